@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Installs rus-service with its test extras into .venv and runs the whole test suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python3 -m venv .venv
+.venv/bin/pip install -q --upgrade pip
+.venv/bin/pip install -q -e ".[test]"
+exec .venv/bin/python -m pytest -n 2 -q "$@"
