@@ -23,12 +23,13 @@ FT_SAMPLE_RATE_HZ = 7000
 GAMMA_SI_130_10_RANGE = np.array([130.0, 130.0, 400.0, 10.0, 10.0, 10.0])   # N, N, N, Nm, Nm, Nm
 DEFAULT_NOISE_STD = np.array([0.03, 0.03, 0.05, 1.5e-3, 1.5e-3, 1.0e-3])    # about the Gamma's resolution
 GRAVITY_BASE = np.array([0.0, 0.0, -9.81])                                  # m/s^2, base frame (z up)
+_NOISE_BLOCK = 1024                                                         # samples of noise drawn at once
 _DEFAULT_BIAS_SPAN = np.array([2.0, 2.0, 3.0, 0.1, 0.1, 0.05])              # N, Nm: unbiased gauge offsets
 
 
 def _vector6(name: str, value, allow_negative: bool = True) -> np.ndarray:
     v = np.array(value, dtype=float)
-    if v.shape != (6,) or not np.all(np.isfinite(v)):
+    if v.shape != (6,) or not np.isfinite(v).all():
         raise ValueError(f"{name}: expected 6 finite numbers, got {value!r}")
     if not allow_negative and np.any(v < 0):
         raise ValueError(f"{name}: must be >= 0, got {value!r}")
@@ -72,6 +73,8 @@ class FTSim:
         self.stalled = False
         self.forced_saturation = False
         self._last: FTReading | None = None
+        self._noise = np.zeros((0, 6))
+        self._noise_next = 0
         self._last_t_s = -math.inf
 
     def gravity_wrench(self, R_base_sensor: np.ndarray) -> np.ndarray:
@@ -101,9 +104,12 @@ class FTSim:
         if self.stalled and self._last is not None:
             return self._last
         self._last_t_s = t_s
-        raw = (contact + gravity + self.bias + self.drift_per_s * t_s
-               + self.noise_std * self._rng.standard_normal(6))
-        saturated = bool(np.any(np.abs(raw) > self.ranges)) or self.forced_saturation
+        if self._noise_next == len(self._noise):     # white noise drawn in blocks: the same stream, fewer calls
+            self._noise = self.noise_std * self._rng.standard_normal((_NOISE_BLOCK, 6))
+            self._noise_next = 0
+        raw = contact + gravity + self.bias + self.drift_per_s * t_s + self._noise[self._noise_next]
+        self._noise_next += 1
+        saturated = bool((np.abs(raw) > self.ranges).any()) or self.forced_saturation
         wrench = np.clip(raw, -self.ranges, self.ranges)
         wrench.setflags(write=False)
         self._last = FTReading(ft_sequence=self.sequence_at(t_s), wrench=wrench, saturated=saturated)
