@@ -1,0 +1,338 @@
+"""B-mode perception: Otsu target segmentation, bone-surface detection, fan-motion trigger.
+
+Image frame (docs/contracts.md): pixel (u, v) = (column, row); u along the probe x axis
+(lateral, 40 mm aperture), v along the probe z axis (depth), origin at the top-left, at the
+probe face. Pixel (u, v) covers [u, u+1) x [v, v+1); its centre maps to the probe (tool) frame as
+    x = (u + 0.5) * spacing_u - W * spacing_u / 2,  y = 0,  z = (v + 0.5) * spacing_v      [m]
+i.e. the image is centred on the probe axis (the convention of sim_backend/bmode.py); fractional
+(u, v) interpolate between pixel centres. Pixel spacing is 0.067 mm by default (seed
+paper's s_h); pass one float (square pixels) or (spacing_u, spacing_v), in m.
+Images are 2-D arrays of any real dtype (grey levels; only relative levels matter).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from scipy import ndimage
+
+DEFAULT_PIXEL_SPACING_M = 0.067e-3
+
+
+def _spacing(pixel_spacing_m) -> tuple[float, float]:
+    s = np.broadcast_to(np.asarray(pixel_spacing_m, dtype=float), (2,))
+    if not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise ValueError("pixel_spacing_m: must be positive (one value or (u, v))")
+    return float(s[0]), float(s[1])
+
+
+def _image(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image, dtype=float)
+    if img.ndim != 2 or min(img.shape) < 3:
+        raise ValueError(f"image: must be a 2-D array of at least 3x3 pixels, got shape {img.shape}")
+    if not np.all(np.isfinite(img)):
+        raise ValueError("image: must be finite")
+    return img
+
+
+def _rows(depth_band_m, n_rows: int, spacing_v: float) -> tuple[int, int]:
+    if depth_band_m is None:
+        return 0, n_rows
+    z0, z1 = depth_band_m
+    if not 0 <= z0 < z1:
+        raise ValueError("depth_band_m: must be (z0, z1) with 0 <= z0 < z1, m")
+    r0 = min(int(np.floor(z0 / spacing_v)), n_rows)
+    r1 = min(int(np.ceil(z1 / spacing_v)), n_rows)
+    if r1 - r0 < 1:
+        raise ValueError("depth_band_m: lies outside the image")
+    return r0, r1
+
+
+def pixel_to_probe(u: np.ndarray, v: np.ndarray, image_width: int,
+                   pixel_spacing_m=DEFAULT_PIXEL_SPACING_M) -> np.ndarray:
+    """Pixel coordinates (column u, row v; may be fractional) -> (N, 3) points in the probe frame, m."""
+    su, sv = _spacing(pixel_spacing_m)
+    u = np.atleast_1d(np.asarray(u, dtype=float))
+    v = np.atleast_1d(np.asarray(v, dtype=float))
+    if u.shape != v.shape:
+        raise ValueError("v: must have the same shape as u")
+    return np.stack([(u + 0.5 - image_width / 2.0) * su, np.zeros_like(u), (v + 0.5) * sv], axis=-1)
+
+
+def otsu_threshold(values: np.ndarray, n_bins: int = 256) -> float:
+    """Otsu's threshold: the level maximising the between-class variance of the histogram."""
+    v = np.asarray(values, dtype=float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size < 2 or v.min() == v.max():
+        raise ValueError("values: need at least two distinct finite values")
+    if n_bins < 2:
+        raise ValueError("n_bins: must be >= 2")
+    hist, edges = np.histogram(v, bins=n_bins)
+    centres = (edges[:-1] + edges[1:]) / 2.0
+    w0 = np.cumsum(hist).astype(float)
+    w1 = w0[-1] - w0
+    s0 = np.cumsum(hist * centres)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = w0 * w1 * (s0 / w0 - (s0[-1] - s0) / w1) ** 2
+    between[(w0 == 0) | (w1 == 0)] = -1.0
+    # Between two separated populations every level in the empty gap is optimal: take its middle.
+    best = np.flatnonzero(between >= between.max() * (1 - 1e-12))
+    return float((edges[best[0] + 1] + edges[best[-1] + 1]) / 2.0)
+
+
+@dataclass(frozen=True)
+class TargetSegmentation:
+    """Largest connected Otsu region of the target in one frame.
+
+    mask: (H, W) bool; threshold: Otsu level on the smoothed image; area_px: pixels in mask;
+    contrast: |mean inside - mean of the rest of the search region| / std of the rest (smoothed
+    image), the evidence that the region is a distinct target and not a half of plain speckle;
+    centroid_px: (u, v) in pixels or None if nothing was found; centroid_mm: (lateral from the
+    image's left edge, depth from the probe face) in mm, i.e. ((u + 0.5) s_u, (v + 0.5) s_v), or None; centroid_probe_m: (3,) in the
+    probe frame, m, or None. The paper's c_h (centroid height in pixels) is centroid_px[1].
+    """
+
+    mask: np.ndarray
+    threshold: float
+    area_px: int
+    contrast: float
+    centroid_px: np.ndarray | None
+    centroid_mm: np.ndarray | None
+    centroid_probe_m: np.ndarray | None
+
+    @property
+    def found(self) -> bool:
+        return self.centroid_px is not None
+
+
+def segment_target(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
+                   depth_band_m: tuple[float, float] | None = None, target_brighter: bool = True,
+                   smoothing_m: float = 0.4e-3, min_area_m2: float = 4e-6, min_contrast: float = 4.0,
+                   exclude_columns: np.ndarray | None = None) -> TargetSegmentation:
+    """Segment the target: smooth the speckle, Otsu threshold inside the depth band, keep the largest component.
+
+    depth_band_m: (z0, z1) depth range searched, m (e.g. below the bone/skin region); None = whole image.
+    exclude_columns: (W,) bool, columns left out (e.g. under a detected bone surface, whose shadow
+    would otherwise be Otsu's second class).
+    min_area_m2, min_contrast: a smaller or less distinct largest component means "no target"
+    (default 4 mm^2; 4 background standard deviations: plain speckle split at its Otsu level
+    scores about 1, a target 4 x brighter about 14).
+    """
+    img = _image(image)
+    su, sv = _spacing(pixel_spacing_m)
+    if smoothing_m < 0 or min_area_m2 < 0 or min_contrast < 0:
+        raise ValueError("smoothing_m, min_area_m2, min_contrast: must be >= 0")
+    r0, r1 = _rows(depth_band_m, img.shape[0], sv)
+    search = np.zeros(img.shape, dtype=bool)
+    search[r0:r1] = True
+    if exclude_columns is not None:
+        cols = np.asarray(exclude_columns)
+        if cols.shape != (img.shape[1],) or cols.dtype != bool:
+            raise ValueError(f"exclude_columns: must be a ({img.shape[1]},) bool array")
+        search[:, cols] = False
+    smooth = ndimage.gaussian_filter(img, sigma=(smoothing_m / sv, smoothing_m / su)) if smoothing_m else img
+    def not_found(threshold: float, contrast: float) -> TargetSegmentation:
+        return TargetSegmentation(np.zeros(img.shape, dtype=bool), threshold, 0, contrast, None, None, None)
+
+    if not search.any() or np.ptp(smooth[search]) == 0:
+        return not_found(float("nan"), 0.0)
+    threshold = otsu_threshold(smooth[search])
+    mask = search & ((smooth > threshold) if target_brighter else (smooth <= threshold))
+    labels, n = ndimage.label(mask)
+    if n == 0:
+        return not_found(threshold, 0.0)
+    sizes = np.bincount(labels.ravel())[1:]
+    largest = ndimage.binary_fill_holes(labels == int(np.argmax(sizes)) + 1) & search
+    area = int(largest.sum())
+    rest = smooth[search & ~largest]
+    contrast = (float(abs(smooth[largest].mean() - rest.mean()) / max(rest.std(), 1e-12))
+                if rest.size > 1 else 0.0)
+    if area * su * sv < min_area_m2 or contrast < min_contrast:
+        return not_found(threshold, contrast)
+    v, u = np.nonzero(largest)
+    centroid_px = np.array([u.mean(), v.mean()])
+    return TargetSegmentation(
+        mask=largest, threshold=threshold, area_px=area, contrast=contrast, centroid_px=centroid_px,
+        centroid_mm=np.array([(centroid_px[0] + 0.5) * su, (centroid_px[1] + 0.5) * sv]) * 1e3,
+        centroid_probe_m=pixel_to_probe(centroid_px[0], centroid_px[1], img.shape[1], (su, sv))[0])
+
+
+@dataclass(frozen=True)
+class BoneSurface:
+    """Per-column bone surface: rows_px (W,) sub-pixel row of the bone surface (the upper,
+    leading edge of the bright cortical line), NaN where there is none."""
+
+    rows_px: np.ndarray
+
+    @property
+    def columns(self) -> np.ndarray:
+        """(W,) bool, columns with a detected bone surface."""
+        return np.isfinite(self.rows_px)
+
+    @property
+    def fraction(self) -> float:
+        """Fraction of image columns with a bone surface."""
+        return float(self.columns.mean())
+
+
+def detect_bone_surface(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
+                        depth_band_m: tuple[float, float] = (0.5e-3, 20e-3),
+                        shadow_gap_m: float = 1.0e-3, shadow_depth_m: float = 5.0e-3,
+                        min_peak_ratio: float = 1.3, max_shadow_ratio: float = 0.25,
+                        max_shadow_to_tissue: float = 0.5, min_width_m: float = 1.5e-3,
+                        smoothing_m: float = 0.1e-3, edge_search_m: float = 1.5e-3) -> BoneSurface:
+    """Find a bright line with an acoustic shadow beneath it in each column.
+
+    Levels are compared as ratios to the tissue level of the log-compressed grey image (what the
+    scanner outputs): 1.3 x tissue is about +8 dB on a 60 dB / 255-level map at typical gain.
+    In each column of the smoothed image (smoothing_m, plus a 0.5 mm lateral average against
+    speckle) the brightest row inside depth_band_m is the candidate. It is bone when
+      - its brightness >= min_peak_ratio * tissue level (median of the smoothed pixels between
+        the top of the band and the candidates: the tissue the beam crossed, whatever lies below),
+      - the mean over shadow_depth_m starting shadow_gap_m below it is <= max_shadow_ratio * peak
+        and <= max_shadow_to_tissue * tissue level (a complete shadow, not just a bright speck).
+    Runs of bone columns narrower than min_width_m are dropped. The surface is the line's upper
+    edge: where, going up from the peak (at most edge_search_m), the brightness falls below
+    halfway between the peak and the tissue level, interpolated between pixel centres. (The echo
+    starts at the interface; the peak of a 0.6 mm cortical band lies ~0.3 mm deeper.)
+    """
+    img = _image(image)
+    su, sv = _spacing(pixel_spacing_m)
+    r0, r1 = _rows(depth_band_m, img.shape[0], sv)
+    smooth = ndimage.gaussian_filter(img, sigma=(smoothing_m / sv, smoothing_m / su))
+    smooth = ndimage.uniform_filter1d(smooth, size=max(int(round(0.5e-3 / su)), 1), axis=1)
+    band = smooth[r0:r1]
+    peak_rows = r0 + np.argmax(band, axis=0)
+    cols = np.arange(img.shape[1])
+    peak = smooth[peak_rows, cols]
+    k = max(int(round(edge_search_m / sv)), 1)
+    tissue = _tissue_level(smooth, r0, peak_rows - k)
+    gap, depth = int(round(shadow_gap_m / sv)), max(int(round(shadow_depth_m / sv)), 1)
+    cumulative = np.vstack([np.zeros((1, img.shape[1])), np.cumsum(smooth, axis=0)])
+    lo = np.minimum(peak_rows + gap, img.shape[0])
+    hi = np.minimum(lo + depth, img.shape[0])
+    has_shadow_rows = hi > lo
+    shadow = (cumulative[hi, cols] - cumulative[lo, cols]) / np.maximum(hi - lo, 1)
+    is_bone = (has_shadow_rows & (peak >= min_peak_ratio * tissue) & (shadow <= max_shadow_ratio * peak)
+               & (shadow <= max_shadow_to_tissue * tissue))
+    labels, n = ndimage.label(is_bone)
+    if n:
+        widths = np.bincount(labels)[1:] * su
+        is_bone &= np.isin(labels, np.flatnonzero(widths >= min_width_m) + 1)
+    # Leading edge: rows peak-K .. peak of each column; the last one below half-maximum.
+    window_rows = np.clip(peak_rows[None, :] + np.arange(-k, 1)[:, None], 0, None)
+    window = smooth[window_rows, cols[None, :]]                  # (K+1, W), last row = peak
+    half = (peak + tissue) / 2.0
+    below = window[:-1] < half[None, :]
+    j = np.where(below.any(axis=0), k - 1 - np.argmax(below[::-1], axis=0), 0)
+    lower, upper = window[j, cols], window[j + 1, cols]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(upper > lower, (half - lower) / (upper - lower), 0.0)
+    edge = window_rows[j, cols] + np.clip(frac, 0.0, 1.0) * (window_rows[j + 1, cols] - window_rows[j, cols])
+    return BoneSurface(rows_px=np.where(is_bone, edge, np.nan))
+
+
+def _tissue_level(smooth: np.ndarray, top_row: int, bottom_rows: np.ndarray, min_pixels: int = 200) -> float:
+    """Median of the pixels from top_row down to bottom_rows[col] in each column (the crossed
+    tissue); the median of the whole image if that is fewer than min_pixels."""
+    rows = np.arange(smooth.shape[0])[:, None]
+    above = (rows >= top_row) & (rows < bottom_rows[None, :])
+    values = smooth[above] if above.sum() >= min_pixels else smooth.ravel()
+    return float(np.median(values))
+
+
+def bone_surface_points_from_frame(image: np.ndarray, T_base_probe: np.ndarray,
+                                   pixel_spacing_m=DEFAULT_PIXEL_SPACING_M, **detect_kwargs) -> np.ndarray:
+    """Bone-surface points of one tracked frame in the base frame: (K, 3), m.
+
+    T_base_probe: 4x4 pose of the probe (tool) frame in the base frame at the frame's (calibrated)
+    time. detect_kwargs go to detect_bone_surface.
+    """
+    T = np.asarray(T_base_probe, dtype=float)
+    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError("T_base_probe: must be a 4x4 homogeneous transform")
+    surface = detect_bone_surface(image, pixel_spacing_m, **detect_kwargs)
+    u = np.flatnonzero(surface.columns)
+    p_probe = pixel_to_probe(u, surface.rows_px[u], np.asarray(image).shape[1], pixel_spacing_m)
+    return p_probe @ T[:3, :3].T + T[:3, 3]
+
+
+class View(str, Enum):
+    """What a frame shows under the probe."""
+
+    BONE = "bone"
+    TARGET = "target"
+    NONE = "none"
+
+
+@dataclass(frozen=True)
+class FrameView:
+    view: View
+    bone: BoneSurface
+    target: TargetSegmentation
+
+
+def classify_frame_view(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
+                        target_band_m: tuple[float, float] | None = None,
+                        min_bone_fraction: float = 0.2, target_brighter: bool = True) -> FrameView:
+    """BONE if a bone surface spans >= min_bone_fraction of the columns, else TARGET if the
+    target is segmented (outside the bone columns, inside target_band_m), else NONE."""
+    if not 0 < min_bone_fraction <= 1:
+        raise ValueError("min_bone_fraction: must be in (0, 1]")
+    bone = detect_bone_surface(image, pixel_spacing_m)
+    target = segment_target(image, pixel_spacing_m, depth_band_m=target_band_m,
+                            target_brighter=target_brighter, exclude_columns=bone.columns)
+    if bone.fraction >= min_bone_fraction:
+        view = View.BONE
+    elif target.found:
+        view = View.TARGET
+    else:
+        view = View.NONE
+    return FrameView(view=view, bone=bone, target=target)
+
+
+@dataclass(frozen=True)
+class ViewTransition:
+    """A confirmed change between BONE and TARGET; frame_index is the first frame of the new view."""
+
+    frame_index: int
+    from_view: View
+    to_view: View
+
+
+class FanMotionTrigger:
+    """Online detector of "bone surface -> target region or back" over a frame sequence.
+
+    A view is confirmed after `min_run` consecutive frames showing it; NONE frames are ignored.
+    `update` returns a ViewTransition when the confirmed view flips between BONE and TARGET.
+    """
+
+    def __init__(self, min_run: int = 3) -> None:
+        if min_run < 1:
+            raise ValueError("min_run: must be >= 1")
+        self.min_run = min_run
+        self.confirmed: View | None = None
+        self._candidate: View | None = None
+        self._run_start = 0
+        self._run = 0
+        self._index = -1
+
+    def update(self, view: View | str) -> ViewTransition | None:
+        view = View(view)
+        self._index += 1
+        if view is View.NONE:
+            return None
+        if view is not self._candidate:
+            self._candidate, self._run_start, self._run = view, self._index, 0
+        self._run += 1
+        if self._run < self.min_run or view is self.confirmed:
+            return None
+        previous, self.confirmed = self.confirmed, view
+        return None if previous is None else ViewTransition(self._run_start, previous, view)
+
+
+def view_transitions(views, min_run: int = 3) -> list[ViewTransition]:
+    """All confirmed BONE <-> TARGET transitions of a sequence of views (see FanMotionTrigger)."""
+    trigger = FanMotionTrigger(min_run)
+    return [t for t in (trigger.update(v) for v in views) if t is not None]
