@@ -1,0 +1,133 @@
+"""One cycle of the 1 kHz loop: estimate, observe, control, supervise, guard.
+
+`ControlCore.cycle` is what the real-time process calls once per FRI monitoring message (and what the
+lock-step simulation calls once per physics step). It owns the active impedance controller, the
+F/T compensation and the safety supervisor; the application reaches it only through `set_target`,
+`set_gains`, `heartbeat`, `request_estop` and `reset` (in the real-time process those arrive through
+shared memory). After a trip it runs the safe stop: stiff hold gains at once (no feed-forward force),
+target retracting along the tool axis at the limited speed, then holding, until `reset`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from rus_service.control.ft_compensation import FTCompensator, ToolLoad, tool_load
+from rus_service.control.impedance import (CartesianImpedanceController, ImpedanceGains, JointState,
+                                           hold_gains)
+from rus_service.control.robot_model import RobotModel
+from rus_service.control.safety import SafetyInputs, SafetyLimits, SafetySupervisor, Trip
+
+VELOCITY_FILTER_HZ = 150.0   # first-order low-pass on finite-difference joint velocities
+
+
+@dataclass(frozen=True)
+class CycleInput:
+    """Measurements of one cycle. Times are robot time, s."""
+
+    t_s: float
+    q: np.ndarray                    # (7,) measured joint positions, rad
+    ft_wrench_sensor: np.ndarray     # (6,) newest raw F/T reading, sensor frame (N, Nm)
+    ft_t_s: float                    # robot time of the newest fresh F/T sample
+    ft_saturated: bool = False
+    ft_error: bool = False
+    fri_quality_ok: bool = True
+
+
+@dataclass(frozen=True)
+class CycleOutput:
+    tau_nm: np.ndarray               # (7,) what goes to the wire (guarded)
+    T_base_tool: np.ndarray          # measured tool pose
+    v_base_tool: np.ndarray          # (6,) tool twist, base axes
+    wrench_tool: np.ndarray          # (6,) compensated contact wrench the tool applies, tool frame
+    new_trip: Trip | None            # the trip that happened this cycle, if any
+
+
+class ControlCore:
+    def __init__(self, model: RobotModel, q0: np.ndarray, dt_s: float = 1e-3,
+                 limits: SafetyLimits | None = None, load: ToolLoad | None = None,
+                 gains: ImpedanceGains | None = None):
+        self.model = model
+        self.dt_s = float(dt_s)
+        q0 = np.asarray(q0, dtype=float)
+        self.controller = CartesianImpedanceController(model, gains or hold_gains(), q0, dt_s)
+        q_lower, q_upper, _, _ = model.joint_limits()
+        self.supervisor = SafetySupervisor(limits or SafetyLimits(), q_lower, q_upper)
+        self.compensator = FTCompensator(load or tool_load(model.tool))
+        self._q_prev = q0.copy()
+        self._dq = np.zeros(7)
+        self._alpha = 1.0 - np.exp(-2.0 * np.pi * VELOCITY_FILTER_HZ * self.dt_s)
+        self._target_t_s = 0.0
+        self._heartbeat_t_s = 0.0
+        self._retract_from: np.ndarray | None = None
+        self.last_inputs: SafetyInputs | None = None
+        self.last_output: CycleOutput | None = None
+
+    # --- the application's side ---------------------------------------------------------------------
+
+    def set_target(self, T_base_tool_d: np.ndarray, t_s: float) -> None:
+        """A new target pose from the application (ignored while a trip is latched)."""
+        self._target_t_s = t_s
+        if not self.supervisor.tripped:
+            self.controller.set_target(T_base_tool_d)
+
+    def set_gains(self, gains: ImpedanceGains, blend_s: float = 0.5) -> None:
+        if not self.supervisor.tripped:
+            self.controller.set_gains(gains, blend_s)
+
+    def heartbeat(self, t_s: float) -> None:
+        self._heartbeat_t_s = t_s
+
+    def request_estop(self) -> None:
+        self.supervisor.estop_requested = True
+
+    def bias_ft(self, reading_sensor: np.ndarray, q: np.ndarray) -> None:
+        R = self.model.T_base_frame(q, "ft_sensor")[:3, :3]
+        self.compensator.set_bias(reading_sensor, R)
+
+    def reset(self, t_s: float) -> None:
+        """Explicit reset after a trip; hold where the tool is now. Raises if the cause persists."""
+        if self.last_inputs is None:
+            return
+        inputs = SafetyInputs(**{**self.last_inputs.__dict__, "target_age_s": 0.0, "heartbeat_age_s": 0.0})
+        self.supervisor.reset(inputs)
+        self._retract_from = None
+        self._target_t_s = self._heartbeat_t_s = t_s
+        self.controller.set_target(self.last_output.T_base_tool)
+
+    # --- the loop's side ----------------------------------------------------------------------------
+
+    def cycle(self, inp: CycleInput) -> CycleOutput:
+        q = inp.q
+        self._dq += self._alpha * ((q - self._q_prev) / self.dt_s - self._dq)
+        self._q_prev = q.copy()
+        T_tool, jac, T_sensor = self.model.kinematics_with_sensor(q)
+        twist = jac @ self._dq
+        wrench_tool = self.compensator.contact_wrench_tool(inp.ft_wrench_sensor, T_sensor[:3, :3])
+        inputs = SafetyInputs(
+            q=q, p_base_tool=T_tool[:3, 3], v_base_tool=twist[:3],
+            contact_force_n=math.sqrt(wrench_tool[:3] @ wrench_tool[:3]), ft_age_s=inp.t_s - inp.ft_t_s,
+            ft_saturated=inp.ft_saturated, ft_error=inp.ft_error, fri_quality_ok=inp.fri_quality_ok,
+            target_age_s=inp.t_s - self._target_t_s, heartbeat_age_s=inp.t_s - self._heartbeat_t_s,
+        )
+        self.last_inputs = inputs
+        new_trip = self.supervisor.check(inp.t_s, inputs)
+        if new_trip is not None:
+            self._retract_from = T_tool.copy()
+            self.controller.set_gains(hold_gains(), blend_s=0.0)
+        if self._retract_from is not None:
+            self.controller.set_target(self._retract_target(inp.t_s))
+        tau = self.controller.update(JointState(inp.t_s, q, self._dq), (T_tool, jac))
+        out = CycleOutput(self.supervisor.guard_torque(tau), T_tool, twist, wrench_tool, new_trip)
+        self.last_output = out
+        return out
+
+    def _retract_target(self, t_s: float) -> np.ndarray:
+        """Safe stop: back along the tool axis from the trip pose at the limited speed, then hold."""
+        lim = self.supervisor.limits
+        distance = min(lim.retract_speed_m_s * (t_s - self.supervisor.trip.t_s), lim.retract_distance_m)
+        T = self._retract_from.copy()
+        T[:3, 3] -= distance * T[:3, 2]
+        return T
