@@ -1,0 +1,52 @@
+"""End to end: FRI client <-> FRI emulator <-> the pybullet iiwa 7 (sim_backend.arm.SimArm), lock-step."""
+import numpy as np
+import pytest
+
+from rus_service.hal.arm import ArmCommand
+from rus_service.hal.fri.client import FriClient
+from rus_service.hal.fri.enums import ClientCommandMode, SessionState
+from sim_backend.arm import Q_READY_RAD, SimArm, VISCOUS_FRICTION_NMS_PER_RAD
+from sim_backend.fri_emulator import FriEmulator, run_lockstep
+
+TIMEOUT_S = 0.005
+
+
+@pytest.fixture
+def cell():
+    arm = SimArm(tool="indenter", delay_cycles=1)
+    client = FriClient("2.7", bind_host="127.0.0.1", port=0)
+    emulator = FriEmulator(arm, client.local_address, answer_timeout_s=TIMEOUT_S)
+    yield arm, client, emulator
+    emulator.close()
+    client.close()
+    arm.close()
+
+
+def torque_command(tau):
+    return lambda sample: ArmCommand(joint_torque_nm=tau)
+
+
+def test_torque_overlay_moves_the_simulated_arm_and_the_hold_keeps_it(cell):
+    arm, client, emulator = cell
+    zero = torque_command(np.zeros(7))
+    emulator.open_session()
+    samples = run_lockstep(emulator, client, zero, 60, TIMEOUT_S)
+    assert samples[-1].session_state == SessionState.MONITORING_READY
+    assert np.abs(samples[-1].q_rad - Q_READY_RAD).max() < 1e-6           # the robot's position control holds
+    emulator.start_overlay(ClientCommandMode.TORQUE)
+    samples = run_lockstep(emulator, client, zero, 20, TIMEOUT_S)
+    assert samples[-1].session_state == SessionState.COMMANDING_ACTIVE
+    q_start = samples[-1].q_rad
+    tau_push = np.eye(7)[6] * 0.05                                            # 0.05 Nm on A7
+    samples = run_lockstep(emulator, client, torque_command(tau_push), 50, TIMEOUT_S)
+    assert np.array_equal(samples[-1].tau_commanded_nm, tau_push)            # reported back as commanded
+    moved = samples[-1].q_rad - q_start
+    # A7 alone: terminal speed tau / b = 1 rad/s reached within I7 / b ~ 8 ms, for ~48 ms -> ~0.04 rad
+    terminal_speed = tau_push[6] / VISCOUS_FRICTION_NMS_PER_RAD[6]
+    assert 0.5 * terminal_speed * 0.048 < moved[6] < terminal_speed * 0.050
+    assert np.abs(moved[:6]).max() < 1e-3
+    emulator.stop_overlay()
+    samples = run_lockstep(emulator, client, zero, 300, TIMEOUT_S)
+    assert samples[-1].session_state == SessionState.MONITORING_READY
+    assert np.abs(samples[-1].q_rad - samples[-2].q_rad).max() < 1e-5         # held still again
+    assert emulator.counters.misses == 0 and emulator.counters.rejected == {}
