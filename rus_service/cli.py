@@ -36,11 +36,47 @@ def cmd_sim_bench(args) -> int:
     return 0
 
 
+# --- rus bench ... ------------------------------------------------------------------------------------
+
+def cmd_bench_fri(args) -> int:
+    from rus_service.hal.fri.bench import run_fri_bench
+
+    _print_json(run_fri_bench(seconds=args.seconds, send_period_ms=args.period_ms, version=args.version))
+    return 0
+
+
+GROUPS = {
+    "sim": "the simulated robot cell",
+    "bench": "speed benchmarks (JSON)",
+    "eval": "evaluations on the simulated cell (JSON)",
+    "train": "train models from the simulator",
+    "calibrate": "calibrations",
+    "log": "MCAP session logs",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The whole command tree. Each area registers its commands under the shared groups."""
     parser = argparse.ArgumentParser(prog="rus", description="rus-service: tactile-guided robotic intercostal ultrasound")
     sub = parser.add_subparsers(dest="command", required=True)
+    groups = {name: sub.add_parser(name, help=text).add_subparsers(dest=f"{name}_command", required=True)
+              for name, text in GROUPS.items()}
+    register_sim(groups)
+    register_bench(groups)
+    return parser
 
-    sim = sub.add_parser("sim", help="the simulated robot cell").add_subparsers(dest="sim_command", required=True)
+
+def register_bench(groups: dict) -> None:
+    p = groups["bench"].add_parser("fri", help="FRI client against the emulator on loopback, real-time")
+    p.add_argument("--json", action="store_true", help="print JSON (the only format)")
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--period-ms", type=int, default=1, choices=(1, 2, 5, 10))
+    p.add_argument("--version", default="2.7", choices=("1.11", "1.14", "1.15", "1.16", "2.5", "2.7"))
+    p.set_defaults(func=cmd_bench_fri)
+
+
+def register_sim(groups: dict) -> None:
+    sim = groups["sim"]
     p = sim.add_parser("sweep", help="one tactile sweep across the ribs (3 N, 4.86 mm/s)")
     p.add_argument("--phantom", default="A", help="preset (A, B, stiff, C) or a phantom spec TOML file")
     p.add_argument("--out", required=True, help="output folder")
@@ -54,7 +90,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--frames", type=int, default=60)
     p.set_defaults(func=cmd_sim_bench)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

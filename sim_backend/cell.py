@@ -27,7 +27,7 @@ from rus_service.control.vec3 import cross3
 from sim_backend.arm import Q_READY_RAD, SimArm
 from sim_backend.backend import ArmSnapshot, FTReading
 from sim_backend.ft_sim import FTSim
-from sim_backend.phantom import Phantom, load_phantom_spec
+from sim_backend.phantom import Phantom, PhantomSpec, load_phantom_spec
 from sim_backend.tissue import Contact, indenter_contact, probe_contact
 
 BMODE_PERIOD_S = 1.0 / 30.0
@@ -35,7 +35,7 @@ BMODE_PERIOD_S = 1.0 / 30.0
 
 @dataclass(frozen=True)
 class CellConfig:
-    phantom: str | Path = "A"            # preset name or TOML spec file
+    phantom: str | Path | PhantomSpec = "A"   # preset name, TOML spec file, or a spec
     tool: str = "indenter"               # "indenter" or "probe"
     seed: int = 0
     delay_cycles: int = 1                # actuation delay of torque commands, cycles
@@ -53,7 +53,7 @@ def tool_down_rotation(yaw_rad: float = 0.0) -> np.ndarray:
 class SimCell:
     def __init__(self, config: CellConfig = CellConfig()):
         self.config = config
-        spec = load_phantom_spec(config.phantom)
+        spec = config.phantom if isinstance(config.phantom, PhantomSpec) else load_phantom_spec(config.phantom)
         self.phantom = Phantom(spec, config.T_base_phantom, seed=config.seed)
         self._T_phantom_base = np.linalg.inv(self.phantom.T_base_phantom)
         self.dt_s = 1e-3
