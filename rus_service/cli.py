@@ -45,6 +45,35 @@ def cmd_bench_fri(args) -> int:
     return 0
 
 
+# --- rus log ... / rus record -------------------------------------------------------------------------
+
+def cmd_log_info(args) -> int:
+    from rus_service.recording.logtools import log_info
+
+    _print_json(log_info(Path(args.file)))
+    return 0
+
+
+def cmd_log_recover(args) -> int:
+    from rus_service.recording.logtools import log_recover
+
+    report = log_recover(Path(args.file), Path(args.out))
+    _print_json(report)
+    return 0
+
+
+def cmd_record(args) -> int:
+    from rus_service.recording.recorder import run_recorder
+    from rus_service.recording.writer import RotationPolicy
+
+    report = run_recorder(args.robot, args.connect, Path(args.out), listen=args.listen,
+                          flush_period_s=args.flush_period,
+                          rotation=RotationPolicy(max_bytes=int(args.max_mb * 2**20),
+                                                  max_duration_s=args.max_minutes * 60.0))
+    _print_json(report)
+    return 0
+
+
 GROUPS = {
     "sim": "the simulated robot cell",
     "bench": "speed benchmarks (JSON)",
@@ -63,7 +92,28 @@ def build_parser() -> argparse.ArgumentParser:
               for name, text in GROUPS.items()}
     register_sim(groups)
     register_bench(groups)
+    register_log(groups)
+    p = sub.add_parser("record", help="record a robot's Zenoh streams to MCAP (runs until SIGTERM)")
+    p.add_argument("--robot", required=True)
+    p.add_argument("--connect", nargs="*", default=[], help="Zenoh endpoints, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--listen", nargs="*", default=[])
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--flush-period", type=float, default=0.5, help="s between chunk flushes (<= 1)")
+    p.add_argument("--max-mb", type=float, default=512.0, help="rotate files at this size")
+    p.add_argument("--max-minutes", type=float, default=60.0, help="rotate files after this duration")
+    p.set_defaults(func=cmd_record)
     return parser
+
+
+def register_log(groups: dict) -> None:
+    p = groups["log"].add_parser("info", help="channels, counts and time range of an MCAP file")
+    p.add_argument("file")
+    p.add_argument("--json", action="store_true", help="print JSON (the only format)")
+    p.set_defaults(func=cmd_log_info)
+    p = groups["log"].add_parser("recover", help="rewrite a truncated MCAP file into a valid indexed one")
+    p.add_argument("file")
+    p.add_argument("out")
+    p.set_defaults(func=cmd_log_recover)
 
 
 def register_bench(groups: dict) -> None:

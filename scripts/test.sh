@@ -5,4 +5,5 @@ cd "$(dirname "$0")/.."
 python3 -m venv .venv
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q -e ".[test]"
+npm ci --prefix tests/js --no-audit --no-fund --loglevel=error   # @mcap/core: the independent MCAP reader
 exec .venv/bin/python -m pytest -n 2 -q "$@"

@@ -1,0 +1,202 @@
+"""The recorder: its own process, fed by Zenoh, writing one session's MCAP files.
+
+It opens its own Zenoh session (peer mode, the given loopback/LAN endpoints, multicast scouting off)
+and subscribes to every stream of one robot (`bus_keys.all_streams`) plus the verbatim e-stop key,
+so it never runs inside, and never slows, the control process: a Zenoh callback stamps each sample
+with the host wall-clock receive time and queues it; the recorder's loop writes the queue into a
+`SessionWriter` and closes a chunk every `flush_period_s` (<= 1 s), so a SIGKILL loses at most the
+last period of messages. SIGTERM (or `stop`) ends it cleanly: the queue is drained and the file gets
+its summary and indexes.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing
+import queue
+import re
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import zenoh
+
+from rus_service import bus_keys
+from rus_service.recording.writer import DEFAULT_CHUNK_SIZE, RotationPolicy, SessionWriter
+
+DEFAULT_FLUSH_PERIOD_S = 0.5
+MAX_FLUSH_PERIOD_S = 1.0
+_ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")
+_MAX_ERRORS_KEPT = 10
+
+
+def _check_endpoints(endpoints: Sequence[str], name: str) -> list[str]:
+    if isinstance(endpoints, str) or not all(isinstance(e, str) and _ENDPOINT.match(e) for e in endpoints):
+        raise ValueError(f"{name} must be a list of Zenoh locators like 'tcp/127.0.0.1:7447', got {endpoints!r}")
+    return list(endpoints)
+
+
+def _check_flush_period(flush_period_s: float) -> float:
+    if isinstance(flush_period_s, bool) or not isinstance(flush_period_s, (int, float)) \
+            or not 0 < flush_period_s <= MAX_FLUSH_PERIOD_S:
+        raise ValueError(f"flush_period_s must be in (0, {MAX_FLUSH_PERIOD_S}] s, got {flush_period_s!r}")
+    return float(flush_period_s)
+
+
+def zenoh_config(connect: Sequence[str], listen: Sequence[str] = ()) -> zenoh.Config:
+    """A peer-mode Zenoh config with explicit endpoints and multicast scouting off."""
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps("peer"))
+    config.insert_json5("connect/endpoints", json.dumps(_check_endpoints(connect, "endpoints")))
+    config.insert_json5("listen/endpoints", json.dumps(_check_endpoints(listen, "listen")))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+def run_recorder(robot: str, endpoints: Sequence[str], out_dir: str | Path, *, listen: Sequence[str] = (),
+                 flush_period_s: float = DEFAULT_FLUSH_PERIOD_S, rotation: RotationPolicy = RotationPolicy(),
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, prefix: str = "session",
+                 stop: threading.Event | None = None, on_ready: Callable[[], None] | None = None) -> dict:
+    """Record every stream of `robot` into `out_dir` until SIGTERM/SIGINT (main thread) or `stop` is set.
+
+    `endpoints` are the Zenoh locators to connect to, `listen` the ones to listen on. `on_ready` is
+    called once the subscriptions are declared. Returns the report: files written, MCAP messages per
+    MCAP topic (`counts`), samples `received` and `rejected` per key (relative to the robot's prefix,
+    e.g. "state/joints", "@estop"), the first rejection reasons (`errors`) and the number of flushes.
+    """
+    robot = bus_keys.check_robot_name(robot)
+    flush_period_s = _check_flush_period(flush_period_s)
+    config = zenoh_config(endpoints, listen)
+    writer = SessionWriter(out_dir, robot, prefix=prefix, chunk_size=chunk_size, rotation=rotation)
+    stop = stop if stop is not None else threading.Event()
+    samples: queue.SimpleQueue = queue.SimpleQueue()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        log_time_ns = time.time_ns()
+        attachment = sample.attachment
+        samples.put((str(sample.key_expr), sample.payload.to_bytes(),
+                     None if attachment is None else attachment.to_bytes(), log_time_ns))
+
+    previous_handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            previous_handlers[signum] = signal.signal(signum, lambda *_: stop.set())
+    received: Counter[str] = Counter()
+    rejected: Counter[str] = Counter()
+    errors: list[str] = []
+    flushes = 0
+
+    def record(item: tuple) -> None:
+        key = item[0]
+        name = key.removeprefix(f"{bus_keys.PREFIX}/{robot}/")
+        received[name] += 1
+        try:
+            writer.write_sample(*item)
+        except ValueError as error:
+            rejected[name] += 1
+            if len(errors) < _MAX_ERRORS_KEPT:
+                errors.append(str(error))
+
+    session = zenoh.open(config)
+    try:
+        subscribers = [session.declare_subscriber(bus_keys.all_streams(robot), on_sample),
+                       session.declare_subscriber(bus_keys.estop_key(robot), on_sample)]
+        if on_ready is not None:
+            on_ready()
+        next_flush = time.monotonic() + flush_period_s
+        while not stop.is_set():
+            try:
+                record(samples.get(timeout=max(0.0, min(next_flush - time.monotonic(), flush_period_s))))
+            except queue.Empty:
+                pass
+            if time.monotonic() >= next_flush:
+                writer.flush()
+                flushes += 1
+                next_flush = time.monotonic() + flush_period_s
+        for subscriber in subscribers:
+            subscriber.undeclare()
+        while True:
+            try:
+                record(samples.get_nowait())
+            except queue.Empty:
+                break
+    finally:
+        summary = writer.close()
+        session.close()
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
+    return {"robot": robot, **summary, "received": dict(received), "rejected": dict(rejected),
+            "errors": errors, "flushes": flushes}
+
+
+def _recorder_main(robot: str, endpoints: list[str], out_dir: str, options: dict,
+                   ready: multiprocessing.synchronize.Event, reports) -> None:
+    try:
+        report = run_recorder(robot, endpoints, out_dir, on_ready=ready.set, **options)
+    except Exception as error:  # reported to the parent, which raises it
+        report = {"error": f"{type(error).__name__}: {error}"}
+    reports.send(report)
+    reports.close()
+
+
+class RecorderProcess:
+    """`run_recorder` in a spawned process; `start()` waits until it subscribes, `stop()` returns its report."""
+
+    def __init__(self, robot: str, endpoints: Sequence[str], out_dir: str | Path, *, listen: Sequence[str] = (),
+                 flush_period_s: float = DEFAULT_FLUSH_PERIOD_S, rotation: RotationPolicy = RotationPolicy(),
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, prefix: str = "session") -> None:
+        bus_keys.check_robot_name(robot)
+        _check_endpoints(endpoints, "endpoints")
+        _check_endpoints(listen, "listen")
+        options = {"listen": list(listen), "flush_period_s": _check_flush_period(flush_period_s),
+                   "rotation": rotation, "chunk_size": chunk_size, "prefix": prefix}
+        context = multiprocessing.get_context("spawn")
+        self._ready = context.Event()
+        self._reports, child_end = context.Pipe(duplex=False)
+        self._process = context.Process(target=_recorder_main, name="rus-recorder",
+                                        args=(robot, list(endpoints), str(out_dir), options, self._ready, child_end))
+        self._child_end = child_end
+
+    @property
+    def pid(self) -> int | None:
+        return self._process.pid
+
+    def start(self, timeout_s: float = 30.0) -> RecorderProcess:
+        """Spawn the recorder and wait until its subscriptions are declared."""
+        self._process.start()
+        self._child_end.close()
+        deadline = time.monotonic() + timeout_s
+        while not self._ready.wait(0.05):
+            if not self._process.is_alive() or time.monotonic() > deadline:
+                reason = self._reports.recv() if self._reports.poll() else {"error": f"exited before subscribing or not subscribed within {timeout_s} s"}
+                self.kill()
+                raise RuntimeError(f"recorder did not start: {reason.get('error', reason)}")
+        return self
+
+    def stop(self, timeout_s: float = 30.0) -> dict:
+        """SIGTERM the recorder, wait for it to finish its file, and return its report."""
+        self._process.terminate()
+        if not self._reports.poll(timeout_s):
+            self.kill()
+            raise RuntimeError(f"recorder did not finish within {timeout_s} s")
+        report = self._reports.recv()
+        self._process.join(timeout_s)
+        if "error" in report:
+            raise RuntimeError(f"recorder failed: {report['error']}")
+        return report
+
+    def kill(self) -> None:
+        """SIGKILL the recorder (what a crash looks like: the open file stays truncated)."""
+        if self._process.is_alive():
+            self._process.kill()
+        self._process.join()
+
+
+def start_recorder_process(robot: str, endpoints: Sequence[str], out_dir: str | Path, **options) -> RecorderProcess:
+    """Spawn a recorder process (options as `RecorderProcess`) and return it once it is subscribed."""
+    return RecorderProcess(robot, endpoints, out_dir, **options).start()
+
+
+__all__ = ["DEFAULT_FLUSH_PERIOD_S", "RecorderProcess", "run_recorder", "start_recorder_process", "zenoh_config"]
