@@ -74,6 +74,35 @@ def cmd_record(args) -> int:
     return 0
 
 
+# --- registration --------------------------------------------------------------------------------------
+
+def cmd_eval_registration(args) -> int:
+    from rus_service.planning.registration_eval import eval_registration
+
+    _print_json(eval_registration(args.phantom, trials=args.trials, seed=args.seed))
+    return 0
+
+
+def cmd_bench_registration(args) -> int:
+    from rus_service.planning.registration_bench import bench_registration
+
+    _print_json(bench_registration(seed=args.seed))
+    return 0
+
+
+def register_planning(groups: dict) -> None:
+    p = groups["eval"].add_parser("registration", help="tactile registration on simulated phantoms at random poses")
+    p.add_argument("--json", action="store_true", help="print JSON (the only format)")
+    p.add_argument("--phantom", default="A", help="preset or phantom spec TOML file")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_eval_registration)
+    p = groups["bench"].add_parser("registration", help="the project's CPD against rustcpd on the same point sets")
+    p.add_argument("--json", action="store_true", help="print JSON (the only format)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_bench_registration)
+
+
 GROUPS = {
     "sim": "the simulated robot cell",
     "bench": "speed benchmarks (JSON)",
@@ -93,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_sim(groups)
     register_bench(groups)
     register_log(groups)
+    register_planning(groups)
     p = sub.add_parser("record", help="record a robot's Zenoh streams to MCAP (runs until SIGTERM)")
     p.add_argument("--robot", required=True)
     p.add_argument("--connect", nargs="*", default=[], help="Zenoh endpoints, e.g. tcp/127.0.0.1:7447")

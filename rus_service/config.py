@@ -1,0 +1,209 @@
+"""The daemon's configuration: one TOML file, validated strictly.
+
+Every section is a frozen dataclass with documented units; a key that no section knows, a value of the
+wrong type or out of range is a `ConfigError` that names the key (`control.max_force_n: ...`).
+Unspecified keys take the defaults below, which are the seed paper's values where it has one.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+class ConfigError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class RobotSection:
+    name: str = "iiwa7"                     # the <robot> chunk of every Zenoh key (bus_keys)
+
+
+@dataclass(frozen=True)
+class BusSection:
+    mode: str = "peer"                      # "peer" (embedded, no router needed) or "client"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    user: str = ""                          # user/password authentication (deploy/zenoh)
+    password: str = ""
+    tls_root_ca: str = ""                   # TLS files for remote operators (empty: no TLS)
+    tls_cert: str = ""
+    tls_key: str = ""
+    state_rate_hz: float = 100.0            # joints, tool pose, wrench, safety
+    image_rate_hz: float = 10.0             # ultrasound frames on the bus (the log keeps them all)
+
+
+@dataclass(frozen=True)
+class FriSection:
+    version: str = "2.7"                    # 1.11, 1.14, 1.15, 1.16, 2.5, 2.7
+    bind_host: str = "0.0.0.0"
+    port: int = 30200
+    receive_timeout_s: float = 0.1
+
+
+@dataclass(frozen=True)
+class FTSection:
+    kind: str = "netft"                     # "netft" (UDP RDT) or "serial"
+    host: str = "192.168.1.1"               # Net F/T box
+    rdt_port: int = 49152
+    http_port: int = 80
+    mode: str = "realtime"                  # "realtime" or "buffered"
+    rdt_rate_hz: int = 1000
+    serial_port: str = "/dev/ttyUSB0"
+    baudrate: int = 38400
+
+
+@dataclass(frozen=True)
+class GrabberSection:
+    device: str = "/dev/video0"
+    width: int = 1920
+    height: int = 1080
+    pixel_format: str = "YUYV"
+    buffers: int = 3
+    pixel_spacing_mm: float = 0.067         # s_h of the seed paper at 40 mm depth
+
+
+@dataclass(frozen=True)
+class ControlSection:
+    max_force_n: float = 10.0
+    max_tool_speed_m_s: float = 0.10
+    workspace_min_m: tuple[float, float, float] = (0.2, -0.4, 0.0)
+    workspace_max_m: tuple[float, float, float] = (0.9, 0.4, 0.8)
+    ft_timeout_s: float = 0.005
+    target_timeout_s: float = 0.2
+    heartbeat_timeout_s: float = 1.0
+    retract_speed_m_s: float = 0.02
+    retract_distance_m: float = 0.03
+
+
+@dataclass(frozen=True)
+class ScanSection:
+    force_n: float = 3.0                    # seed paper: 3.0 N for indenter and probe
+    speed_mm_s: float = 4.86                # seed paper's tactile sweep speed
+    corners_source: str = "rgbd"            # "rgbd" (automatic) or "operator" (corners.set)
+    image_offset_s: float = 0.268           # temporal calibration: image stream vs tracking
+    force_offset_s: float = 0.032           # F/T stream vs tracking
+    fan_l_adj_mm: float = 10.0              # seed paper's L_adj
+
+
+@dataclass(frozen=True)
+class RecordingSection:
+    enabled: bool = True
+    out_dir: str = "/var/lib/rus/sessions"
+    flush_period_s: float = 0.5
+    max_mb: float = 512.0
+    max_minutes: float = 60.0
+
+
+@dataclass(frozen=True)
+class SimSection:
+    phantom: str = "C"                      # preset or spec file
+    seed: int = 0
+    random_pose: bool = True                # the phantom at a random pose on the table
+    lockstep: bool = True                   # simulated time as fast as possible (False: wall clock)
+
+
+@dataclass(frozen=True)
+class Config:
+    robot: RobotSection = field(default_factory=RobotSection)
+    bus: BusSection = field(default_factory=BusSection)
+    fri: FriSection = field(default_factory=FriSection)
+    ft: FTSection = field(default_factory=FTSection)
+    grabber: GrabberSection = field(default_factory=GrabberSection)
+    control: ControlSection = field(default_factory=ControlSection)
+    scan: ScanSection = field(default_factory=ScanSection)
+    recording: RecordingSection = field(default_factory=RecordingSection)
+    sim: SimSection = field(default_factory=SimSection)
+
+
+_CHOICES = {
+    "bus.mode": ("peer", "client"), "fri.version": ("1.11", "1.14", "1.15", "1.16", "2.5", "2.7"),
+    "ft.kind": ("netft", "serial"), "ft.mode": ("realtime", "buffered"),
+    "grabber.pixel_format": ("YUYV", "NV12", "BGR3", "RGB3", "GREY"), "scan.corners_source": ("rgbd", "operator"),
+}
+_RANGES = {
+    "fri.port": (1, 65535), "ft.rdt_port": (1, 65535), "ft.http_port": (1, 65535), "ft.rdt_rate_hz": (1, 7000),
+    "grabber.buffers": (2, 4), "control.max_force_n": (0.5, 30.0), "control.max_tool_speed_m_s": (0.001, 0.5),
+    "scan.force_n": (0.5, 10.0), "scan.speed_mm_s": (0.5, 30.0), "bus.state_rate_hz": (1.0, 1000.0),
+    "bus.image_rate_hz": (0.1, 60.0), "recording.flush_period_s": (0.05, 1.0), "scan.fan_l_adj_mm": (0.0, 30.0),
+    "control.ft_timeout_s": (0.001, 0.1), "fri.receive_timeout_s": (0.001, 10.0),
+}
+
+
+def _convert(key: str, value, annotation):
+    origin = typing.get_origin(annotation)
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        if args[-1] is not Ellipsis and len(value) != len(args):
+            raise ConfigError(f"{key}: expected {len(args)} values, got {len(value)}")
+        inner = args[0]
+        return tuple(_convert(f"{key}[{i}]", v, inner) for i, v in enumerate(value))
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported type {annotation!r}")
+
+
+def _section(name: str, cls, data) -> object:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{name}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{name}.{unknown[0]}: unknown key (known: {sorted(known)})")
+    values = {}
+    for key, value in data.items():
+        full = f"{name}.{key}"
+        v = _convert(full, value, hints[key])
+        if full in _CHOICES and v not in _CHOICES[full]:
+            raise ConfigError(f"{full}: must be one of {list(_CHOICES[full])}, got {v!r}")
+        if full in _RANGES and not _RANGES[full][0] <= v <= _RANGES[full][1]:
+            raise ConfigError(f"{full}: must be within {list(_RANGES[full])}, got {v!r}")
+        values[key] = v
+    return cls(**values)
+
+
+def config_from_dict(data: dict) -> Config:
+    hints = typing.get_type_hints(Config)
+    unknown = sorted(set(data) - set(hints))
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown section (known: {sorted(hints)})")
+    cfg = Config(**{name: _section(name, hints[name], value) for name, value in data.items()})
+    c = cfg.control
+    if any(lo >= hi for lo, hi in zip(c.workspace_min_m, c.workspace_max_m)):
+        raise ConfigError("control.workspace_min_m: must be below workspace_max_m on every axis")
+    return cfg
+
+
+def load_config(path: str | Path) -> Config:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {p}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return config_from_dict(data)
