@@ -13,29 +13,17 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rus_service.bus import BusConfig
+
 
 class ConfigError(ValueError):
     pass
 
 
 @dataclass(frozen=True)
-class RobotSection:
-    name: str = "iiwa7"                     # the <robot> chunk of every Zenoh key (bus_keys)
-
-
-@dataclass(frozen=True)
-class BusSection:
-    mode: str = "peer"                      # "peer" (embedded, no router needed) or "client"
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    connect: tuple[str, ...] = ()
-    multicast_scouting: bool = False
-    user: str = ""                          # user/password authentication (deploy/zenoh)
-    password: str = ""
-    tls_root_ca: str = ""                   # TLS files for remote operators (empty: no TLS)
-    tls_cert: str = ""
-    tls_key: str = ""
+class PublishSection:
     state_rate_hz: float = 100.0            # joints, tool pose, wrench, safety
-    image_rate_hz: float = 10.0             # ultrasound frames on the bus (the log keeps them all)
+    image_rate_hz: float = 10.0             # ultrasound frames on the bus (the recorder keeps what it gets)
 
 
 @dataclass(frozen=True)
@@ -110,8 +98,8 @@ class SimSection:
 
 @dataclass(frozen=True)
 class Config:
-    robot: RobotSection = field(default_factory=RobotSection)
-    bus: BusSection = field(default_factory=BusSection)
+    bus: BusConfig = field(default_factory=BusConfig)     # [bus]: rus_service.bus.BusConfig (robot name, endpoints, auth, TLS)
+    publish: PublishSection = field(default_factory=PublishSection)
     fri: FriSection = field(default_factory=FriSection)
     ft: FTSection = field(default_factory=FTSection)
     grabber: GrabberSection = field(default_factory=GrabberSection)
@@ -122,15 +110,15 @@ class Config:
 
 
 _CHOICES = {
-    "bus.mode": ("peer", "client"), "fri.version": ("1.11", "1.14", "1.15", "1.16", "2.5", "2.7"),
+    "fri.version": ("1.11", "1.14", "1.15", "1.16", "2.5", "2.7"),
     "ft.kind": ("netft", "serial"), "ft.mode": ("realtime", "buffered"),
     "grabber.pixel_format": ("YUYV", "NV12", "BGR3", "RGB3", "GREY"), "scan.corners_source": ("rgbd", "operator"),
 }
 _RANGES = {
     "fri.port": (1, 65535), "ft.rdt_port": (1, 65535), "ft.http_port": (1, 65535), "ft.rdt_rate_hz": (1, 7000),
     "grabber.buffers": (2, 4), "control.max_force_n": (0.5, 30.0), "control.max_tool_speed_m_s": (0.001, 0.5),
-    "scan.force_n": (0.5, 10.0), "scan.speed_mm_s": (0.5, 30.0), "bus.state_rate_hz": (1.0, 1000.0),
-    "bus.image_rate_hz": (0.1, 60.0), "recording.flush_period_s": (0.05, 1.0), "scan.fan_l_adj_mm": (0.0, 30.0),
+    "scan.force_n": (0.5, 10.0), "scan.speed_mm_s": (0.5, 30.0), "publish.state_rate_hz": (1.0, 1000.0),
+    "publish.image_rate_hz": (0.1, 60.0), "recording.flush_period_s": (0.05, 1.0), "scan.fan_l_adj_mm": (0.0, 30.0),
     "control.ft_timeout_s": (0.001, 0.1), "fri.receive_timeout_s": (0.001, 10.0),
 }
 
@@ -189,7 +177,16 @@ def config_from_dict(data: dict) -> Config:
     unknown = sorted(set(data) - set(hints))
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown section (known: {sorted(hints)})")
-    cfg = Config(**{name: _section(name, hints[name], value) for name, value in data.items()})
+    sections = {}
+    for name, value in data.items():
+        if name == "bus":
+            try:
+                sections[name] = BusConfig.from_mapping(value)
+            except (TypeError, ValueError) as exc:
+                raise ConfigError(str(exc) if str(exc).startswith("bus") else f"bus: {exc}") from None
+        else:
+            sections[name] = _section(name, hints[name], value)
+    cfg = Config(**sections)
     c = cfg.control
     if any(lo >= hi for lo, hi in zip(c.workspace_min_m, c.workspace_max_m)):
         raise ConfigError("control.workspace_min_m: must be below workspace_max_m on every axis")

@@ -11,10 +11,10 @@ def test_defaults_are_the_papers():
 
 def test_a_file_round_trip(tmp_path):
     path = tmp_path / "rus.toml"
-    path.write_text('[robot]\nname = "bench-1"\n[control]\nmax_force_n = 8\nworkspace_min_m = [0.3, -0.3, 0.05]\n'
+    path.write_text('[bus]\nrobot = "bench-1"\n[control]\nmax_force_n = 8\nworkspace_min_m = [0.3, -0.3, 0.05]\n'
                     '[sim]\nphantom = "A"\nseed = 4\n')
     cfg = load_config(path)
-    assert cfg.robot.name == "bench-1" and cfg.control.max_force_n == 8.0
+    assert cfg.bus.robot == "bench-1" and cfg.control.max_force_n == 8.0
     assert cfg.control.workspace_min_m == (0.3, -0.3, 0.05) and cfg.sim.seed == 4
 
 
@@ -31,6 +31,8 @@ def test_a_file_round_trip(tmp_path):
     ({"control": {"workspace_min_m": [1.0, 0.0, 0.0]}}, "control.workspace_min_m"),
     ({"scan": {"corners_source": "camera"}}, "scan.corners_source"),
     ({"bus": "peer"}, "bus"),
+    ({"bus": {"robto": "x"}}, "bus.robto"),
+    ({"publish": {"image_rate_hz": 500.0}}, "publish.image_rate_hz"),
 ])
 def test_a_wrong_key_or_value_names_it(data, field):
     with pytest.raises(ConfigError, match=field.replace("[", r"\[").replace(".", r"\.")):
@@ -41,6 +43,6 @@ def test_missing_and_broken_files(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "absent.toml")
     bad = tmp_path / "bad.toml"
-    bad.write_text("[robot\nname=")
+    bad.write_text("[bus\nrobot=")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)

@@ -8,6 +8,7 @@ It reports `progress` (0..1) and ends with a named `outcome` (None while it runs
 | `LinearMove` | free-space move of the tool to a goal pose | "arrived" |
 | `Approach` | descend along the tool axis until the contact force reaches a threshold | "contact", "no_contact" |
 | `Sweep` | slide the target along a straight line at constant speed (axial position held: the axial stiffness is ~1 N/m, so the desired force does the pressing) | "done" |
+| `PolylineSweep` | the same along a polyline (the sternum paths through the gap minima) | "done" |
 | `Dwell` | hold the target for a time | "done" |
 | `Tilt` | rotate the tool about an axis through its tip (the probe's fan motion) | "done" |
 """
@@ -141,6 +142,38 @@ class Sweep(Primitive):
             self.outcome = "done"
         T = self.T_contact.copy()
         T[:3, 3] += self.s_m * self.direction
+        return T
+
+
+class PolylineSweep(Primitive):
+    """Slide the target through `waypoints_base` (K, 3; the first is the contact pose's position, or near
+    it) at `speed_m_s`, one jerk-limited profile on the arc length; the axial position and the
+    orientation stay those of the contact pose (the desired force does the pressing)."""
+
+    def __init__(self, T_contact: np.ndarray, waypoints_base: np.ndarray, speed_m_s: float = 4.86e-3,
+                 dt_s: float = 1e-3):
+        w = np.asarray(waypoints_base, dtype=float)
+        if w.ndim != 2 or w.shape[1] != 3 or len(w) < 2:
+            raise ValueError("waypoints_base: expected (K >= 2, 3) points")
+        self.T_contact = np.asarray(T_contact, dtype=float).copy()
+        axis = self.T_contact[:3, 2]
+        offsets = w - w[0]
+        offsets -= np.outer(offsets @ axis, axis)          # in the plane normal to the tool axis
+        self._offsets = offsets
+        self._s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(offsets, axis=0), axis=1))))
+        self.length = float(self._s[-1])
+        if self.length <= 0:
+            raise ValueError("waypoints_base: the polyline has no length across the tool axis")
+        self._profile = _Profile([0.0], [self.length], [speed_m_s], [0.05], [0.5], dt_s)
+        self.s_m = 0.0
+
+    def update(self, obs: MotionObservation) -> np.ndarray:
+        self.s_m = float(self._profile.step()[0])
+        self.progress = self.s_m / self.length
+        if self._profile.finished:
+            self.outcome = "done"
+        T = self.T_contact.copy()
+        T[:3, 3] += np.array([np.interp(self.s_m, self._s, self._offsets[:, k]) for k in range(3)])
         return T
 
 

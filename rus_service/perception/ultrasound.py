@@ -109,7 +109,7 @@ class TargetSegmentation:
 def segment_target(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
                    depth_band_m: tuple[float, float] | None = None, target_brighter: bool = True,
                    smoothing_m: float = 0.4e-3, min_area_m2: float = 4e-6, min_contrast: float = 4.0,
-                   exclude_columns: np.ndarray | None = None) -> TargetSegmentation:
+                   exclude_columns: np.ndarray | None = None, min_height_m: float = 0.0) -> TargetSegmentation:
     """Segment the target: smooth the speckle, Otsu threshold inside the depth band, keep the largest component.
 
     depth_band_m: (z0, z1) depth range searched, m (e.g. below the bone/skin region); None = whole image.
@@ -118,6 +118,8 @@ def segment_target(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
     min_area_m2, min_contrast: a smaller or less distinct largest component means "no target"
     (default 4 mm^2; 4 background standard deviations: plain speckle split at its Otsu level
     scores about 1, a target 4 x brighter about 14).
+    min_height_m: components thinner than this along the depth axis are not candidates (reverberation
+    A-lines below the pleura are bright, wide and about 1 mm thin; a target is a blob).
     """
     img = _image(image)
     su, sv = _spacing(pixel_spacing_m)
@@ -143,6 +145,11 @@ def segment_target(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
     if n == 0:
         return not_found(threshold, 0.0)
     sizes = np.bincount(labels.ravel())[1:]
+    if min_height_m > 0:
+        heights = np.array([(sl[0].stop - sl[0].start) * sv for sl in ndimage.find_objects(labels)])
+        sizes = np.where(heights >= min_height_m, sizes, 0)
+        if not sizes.any():
+            return not_found(threshold, 0.0)
     largest = ndimage.binary_fill_holes(labels == int(np.argmax(sizes)) + 1) & search
     area = int(largest.sum())
     rest = smooth[search & ~largest]
