@@ -103,6 +103,32 @@ def register_planning(groups: dict) -> None:
     p.set_defaults(func=cmd_bench_registration)
 
 
+# --- the service ---------------------------------------------------------------------------------------
+
+def cmd_daemon(args) -> int:
+    from dataclasses import replace
+
+    from rus_service.config import Config, ConfigError, load_config
+    from rus_service.daemon import run_daemon
+
+    if not args.sim and not args.config:
+        print("rus daemon: give --config FILE (robot PC) or --sim (simulated cell)", file=sys.stderr)
+        return 2
+    try:
+        config = load_config(args.config) if args.config else Config()
+    except ConfigError as exc:
+        print(f"rus daemon: config error: {exc}", file=sys.stderr)
+        return 2
+    if args.listen:
+        config = replace(config, bus=replace(config.bus, listen=tuple(args.listen)))
+    if args.robot:
+        config = replace(config, bus=replace(config.bus, robot=args.robot))
+    if args.phantom:
+        config = replace(config, sim=replace(config.sim, phantom=args.phantom))
+    out = Path(args.out or config.recording.out_dir)
+    return run_daemon(config, out, sim=args.sim)
+
+
 GROUPS = {
     "sim": "the simulated robot cell",
     "bench": "speed benchmarks (JSON)",
@@ -123,6 +149,14 @@ def build_parser() -> argparse.ArgumentParser:
     register_bench(groups)
     register_log(groups)
     register_planning(groups)
+    p = sub.add_parser("daemon", help="the long-running service (Zenoh RPC, state, logs, scan sessions)")
+    p.add_argument("--config", help="daemon TOML config (robot PC)")
+    p.add_argument("--sim", action="store_true", help="run against the simulated cell")
+    p.add_argument("--out", help="sessions, reports and MCAP logs (default: [recording] out_dir)")
+    p.add_argument("--listen", nargs="*", help="Zenoh listen endpoints (override the config)")
+    p.add_argument("--robot", help="robot name (override the config)")
+    p.add_argument("--phantom", help="simulation: phantom preset or spec (override the config)")
+    p.set_defaults(func=cmd_daemon)
     p = sub.add_parser("record", help="record a robot's Zenoh streams to MCAP (runs until SIGTERM)")
     p.add_argument("--robot", required=True)
     p.add_argument("--connect", nargs="*", default=[], help="Zenoh endpoints, e.g. tcp/127.0.0.1:7447")
@@ -146,7 +180,21 @@ def register_log(groups: dict) -> None:
     p.set_defaults(func=cmd_log_recover)
 
 
+def cmd_bench_control(args) -> int:
+    from rus_service.control.bench import run_control_bench
+
+    _print_json(run_control_bench(args.seconds, args.reference_seconds, not args.no_load))
+    return 0
+
+
 def register_bench(groups: dict) -> None:
+    p = groups["bench"].add_parser("control", help="the control process against the FRI emulator, real time, "
+                                                   "under CPU load, with a reference loop in the same command")
+    p.add_argument("--json", action="store_true", help="print JSON (the only format)")
+    p.add_argument("--seconds", type=float, default=30.0)
+    p.add_argument("--reference-seconds", type=float, default=None)
+    p.add_argument("--no-load", action="store_true", help="without the CPU-loading process")
+    p.set_defaults(func=cmd_bench_control)
     p = groups["bench"].add_parser("fri", help="FRI client against the emulator on loopback, real-time")
     p.add_argument("--json", action="store_true", help="print JSON (the only format)")
     p.add_argument("--seconds", type=float, default=20.0)

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rus_service.control.impedance import hold_gains, scan_gains
-from rus_service.control.motion import Approach, Dwell, LinearMove, Sweep
+from rus_service.control.motion import Approach, Dwell, LinearMove, PolylineSweep, Sweep
 
 SWEEP_SPEED_M_S = 4.86e-3    # seed paper
 SWEEP_FORCE_N = 3.0
@@ -35,8 +35,9 @@ class SweepRecord:
 
 def run_tactile_sweep(runner, T_above_start: np.ndarray, direction_base: np.ndarray, length_m: float,
                       force_n: float = SWEEP_FORCE_N, speed_m_s: float = SWEEP_SPEED_M_S,
-                      lift_m: float = 0.03, settle_s: float = 1.0) -> SweepRecord:
-    """Move above the start, approach to contact, settle at `force_n`, sweep `length_m`, lift off."""
+                      lift_m: float = 0.03, settle_s: float = 1.0, path_base: np.ndarray | None = None) -> SweepRecord:
+    """Move above the start, approach to contact, settle at `force_n`, sweep `length_m` along
+    `direction_base` (or along the polyline `path_base`, (K, 3) base frame), lift off."""
     record = SweepRecord()
     core = runner.core
     core.set_gains(hold_gains(), blend_s=0.2)
@@ -66,7 +67,9 @@ def run_tactile_sweep(runner, T_above_start: np.ndarray, direction_base: np.ndar
 
     runner.recorders.append(keep)
     try:
-        outcome = runner.run(Sweep(T_contact, direction_base, length_m, speed_m_s), max_s=length_m / speed_m_s + 5.0)
+        sweep = (Sweep(T_contact, direction_base, length_m, speed_m_s) if path_base is None
+                 else PolylineSweep(T_contact, path_base, speed_m_s))
+        outcome = runner.run(sweep, max_s=sweep.length / speed_m_s + 5.0)
     finally:
         runner.recorders.remove(keep)
     if outcome != "done":

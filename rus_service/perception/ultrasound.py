@@ -282,14 +282,16 @@ class FrameView:
 
 def classify_frame_view(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
                         target_band_m: tuple[float, float] | None = None,
-                        min_bone_fraction: float = 0.2, target_brighter: bool = True) -> FrameView:
+                        min_bone_fraction: float = 0.2, target_brighter: bool = True,
+                        min_target_height_m: float = 0.0) -> FrameView:
     """BONE if a bone surface spans >= min_bone_fraction of the columns, else TARGET if the
     target is segmented (outside the bone columns, inside target_band_m), else NONE."""
     if not 0 < min_bone_fraction <= 1:
         raise ValueError("min_bone_fraction: must be in (0, 1]")
     bone = detect_bone_surface(image, pixel_spacing_m)
     target = segment_target(image, pixel_spacing_m, depth_band_m=target_band_m,
-                            target_brighter=target_brighter, exclude_columns=bone.columns)
+                            target_brighter=target_brighter, exclude_columns=bone.columns,
+                            min_height_m=min_target_height_m)
     if bone.fraction >= min_bone_fraction:
         view = View.BONE
     elif target.found:

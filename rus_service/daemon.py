@@ -1,0 +1,410 @@
+"""`rus daemon`: the long-running service on the robot PC (or in simulation with `--sim`).
+
+It owns one Zenoh session (embedded, peer mode: no router needed), declares the liveliness token,
+answers the RPC of `docs/interfaces.md` (rpc.RpcServer), publishes the robot state, the scan state and
+progress, clouds, paths, ultrasound frames and events, starts the MCAP recorder in its own process,
+and runs each scan session (`procedure.ScanProcedure`) in a worker thread. The e-stop key stops the
+robot from Zenoh's receive thread at once. systemd: READY=1 once serving, WATCHDOG=1 from the
+application loop (the same loop that publishes the heartbeat), STOPPING=1 on SIGTERM, after which a
+running session is aborted (safe retract) and the logs are closed.
+
+Simulation (`--sim`): each session builds the simulated cell with the phantom of `[sim]` at a seeded
+random pose and drives it in lock-step, in-process, through the real control core (impedance, safety
+supervisor, torque guard). On a robot PC (`--config`), the runner is the real-time control process
+(`control.rt_process`) over FRI and the Net F/T driver.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from rus_service.bus import (Heartbeat, TopicPublisher, UsImagePublisher, declare_alive, open_session,
+                             subscribe_estop)
+from rus_service.config import Config
+from rus_service.procedure import ScanProcedure, SessionOptions
+from rus_service.rpc import TUNABLE_PARAMS, InvalidState, OperationProgress, RpcServer
+from rus_service.scan_state import ScanState, ScanStateMachine, Transition
+from rus_service.template_bundle import TemplateBundle, build_template_bundle, load_template_bundle
+
+STATE_EVERY_CYCLES = 10            # joints, tool pose, wrench, safety at 100 Hz of robot time
+CONTROL_BATCH_CYCLES = 100         # the 1 kHz control data in 10 Hz batches
+HEARTBEAT_PERIOD_S = 0.2
+
+
+def sd_notify(message: str) -> None:
+    """systemd's notification protocol (no-op outside systemd)."""
+    address = os.environ.get("NOTIFY_SOCKET")
+    if not address:
+        return
+    if address.startswith("@"):
+        address = "\0" + address[1:]
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+        s.connect(address)
+        s.sendall(message.encode())
+
+
+class Daemon:
+    def __init__(self, config: Config, out_dir: Path, sim: bool = True):
+        self.config = config
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.sim = sim
+        self.robot = config.bus.robot
+        self.sm = ScanStateMachine()
+        self.sm.listeners.append(self._on_transition)
+        self.params = {name: self._default_param(name) for name in TUNABLE_PARAMS}
+        self.corners: np.ndarray | None = None
+        self.template: TemplateBundle | None = None
+        self.template_name = config.sim.phantom
+        self.procedure: ScanProcedure | None = None
+        self.worker: threading.Thread | None = None
+        self.operation_id: str | None = None
+        self.progress = {"stage": "IDLE", "fraction": 0.0, "message": ""}
+        self.awaiting_tool: str | None = None
+        self._tool_confirmed = threading.Event()
+        self.tool = "indenter"
+        self.report: dict | None = None
+        self.report_dir: str | None = None
+        self.session_count = 0
+        self._stop = threading.Event()
+        self._lock = threading.RLock()
+        self._cycle = 0
+        self._control_batch: dict[str, list] = {}
+        self.session = open_session(config.bus)
+        pub = lambda topic: TopicPublisher(self.session, self.robot, topic)  # noqa: E731
+        self.pubs = {t: pub(t) for t in ("joints", "tool_pose", "wrench", "safety", "control", "scan_state",
+                                         "tactile_cloud", "template_registered", "path_planned", "path_mapped",
+                                         "events")}
+        self.us_pub = UsImagePublisher(self.session, self.robot, max_rate_hz=config.publish.image_rate_hz)
+        self.progress_pub = TopicPublisher(self.session, self.robot, "scan_progress")
+        self.heartbeat = Heartbeat(self.session, self.robot)
+        self.alive = declare_alive(self.session, self.robot)
+        self.estop_sub = subscribe_estop(self.session, self.robot, self._on_estop)
+        self.rpc = RpcServer(self.session, self.robot, self._handlers())
+        self.recorder = None
+
+    # --- life cycle ---------------------------------------------------------------------------------
+
+    def start_recorder(self) -> None:
+        if not self.config.recording.enabled:
+            return
+        from rus_service.recording.recorder import start_recorder_process
+        from rus_service.recording.writer import RotationPolicy
+
+        rec = self.config.recording
+        endpoints = [e for e in self.config.bus.listen] or list(self.config.bus.connect)
+        self.recorder = start_recorder_process(
+            self.robot, endpoints, self.out_dir / "log", flush_period_s=rec.flush_period_s,
+            rotation=RotationPolicy(max_bytes=int(rec.max_mb * 2**20), max_duration_s=rec.max_minutes * 60.0))
+
+    def serve_forever(self) -> None:
+        """The application loop: heartbeat + systemd watchdog until SIGTERM/SIGINT or `stop()`."""
+        sd_notify("READY=1")
+        self.event("info", "DAEMON_READY", f"serving robot {self.robot!r} ({'simulation' if self.sim else 'hardware'})")
+        while not self._stop.wait(HEARTBEAT_PERIOD_S):
+            self.heartbeat.beat(time.monotonic())
+            sd_notify("WATCHDOG=1")
+        self.shutdown()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def shutdown(self) -> None:
+        sd_notify("STOPPING=1")
+        if self.procedure is not None and self.sm.running and self.sm.state != ScanState.ABORTING:
+            try:
+                self.procedure.request_abort()
+            except Exception:       # noqa: BLE001 - already ending
+                pass
+        self._tool_confirmed.set()
+        if self.worker is not None:
+            self.worker.join(timeout=60.0)
+        self.event("info", "DAEMON_STOPPED", "shut down")
+        if self.recorder is not None:
+            time.sleep(0.6)          # let the last messages reach the recorder before it closes
+            self.recorder.stop()
+        self.rpc.close()
+        self.session.close()
+
+    # --- publishing ---------------------------------------------------------------------------------
+
+    def event(self, level: str, code: str, message: str) -> None:
+        self.pubs["events"].publish({"t_s": time.monotonic(), "level": level, "code": code, "message": message})
+
+    def _on_transition(self, tr: Transition) -> None:
+        self.pubs["scan_state"].publish({"t_s": time.monotonic(), "state": tr.state.value,
+                                         "previous": tr.previous.value, "reason": tr.reason})
+
+    def _on_progress(self, stage: str, fraction: float, message: str) -> None:
+        self.progress = {"stage": stage, "fraction": float(fraction), "message": message}
+        if self._progress is not None:
+            self._progress.update(stage, float(fraction), time.monotonic(), message=message)
+
+    def _on_data(self, topic: str, payload: dict) -> None:
+        t_s = time.monotonic()
+        if topic == "us_image":
+            T = np.asarray(payload["T_base_image"], dtype=float)
+            s = 0.067e-3
+            self.us_pub.publish(payload["image"], t_s=float(payload["t_s"]), seq=int(payload["seq"]),
+                                pixel_spacing_m=[s, s], T_base_image=_image_frame(T, payload["image"].shape, s))
+            return
+        msg = {"t_s": t_s}
+        for key, value in payload.items():
+            msg[key] = np.asarray(value).tolist() if isinstance(value, np.ndarray) else value
+        if topic == "path_mapped":
+            w = np.asarray(payload["waypoints_m"])
+            msg = {"t_s": t_s, "waypoints_m": w.tolist(), "normals": [(-np.asarray(payload["normal_base"])).tolist()] * len(w)}
+        if topic == "path_planned":
+            lines = payload["lines_base_m"]
+            msg = {"t_s": t_s, "waypoints_m": [p for line in lines for p in line], "frame": "base",
+                   "corners_base_m": payload["corners_base_m"]}
+        if topic == "tactile_cloud":
+            msg["labels"] = ["rib" if i >= 0 else "gap" for i in payload["labels"]]
+        self.pubs[topic].publish(msg)
+
+    def _record_cycle(self, snap, out) -> None:
+        """Runner recorder: robot state at 100 Hz and the 1 kHz control data in batches."""
+        self._cycle += 1
+        b = self._control_batch
+        b.setdefault("t_batch_s", []).append(snap.t_s)
+        b.setdefault("q_rad", []).append(np.asarray(snap.q).tolist())
+        b.setdefault("wrench_tool", []).append(out.wrench_tool.tolist())
+        b.setdefault("tau_commanded_nm", []).append(out.tau_nm.tolist())
+        if self._cycle % CONTROL_BATCH_CYCLES == 0:
+            self.pubs["control"].publish({"t_s": snap.t_s, **b})
+            self._control_batch = {}
+        if self._cycle % STATE_EVERY_CYCLES:
+            return
+        t = snap.t_s
+        self.pubs["joints"].publish({"t_s": t, "q_rad": np.asarray(snap.q).tolist(),
+                                     "tau_measured_nm": np.asarray(snap.tau_measured).tolist(),
+                                     "tau_commanded_nm": out.tau_nm.tolist()})
+        self.pubs["tool_pose"].publish({"t_s": t, "T_base_tool": out.T_base_tool.tolist(), "frame": "base",
+                                        "child_frame": "tool", "tool": self.tool})
+        self.pubs["wrench"].publish({"t_s": t, "wrench_tool": out.wrench_tool.tolist()})
+        sup = self.procedure.runner.core.supervisor if self.procedure else None
+        trip = sup.trip if sup else None
+        self.pubs["safety"].publish({"t_s": t, "tripped": trip is not None,
+                                     "reason": trip.reason.value if trip else None,
+                                     "detail": trip.detail if trip else "",
+                                     "limits": {"max_force_n": sup.limits.max_force_n} if sup else {}})
+
+    # --- e-stop -------------------------------------------------------------------------------------
+
+    def _on_estop(self, msg: dict) -> None:
+        proc = self.procedure
+        if proc is not None:
+            proc.runner.core.request_estop()
+        self.event("error", "ESTOP", f"e-stop from {msg.get('source', '?')}: {msg.get('reason', '')}")
+
+    # --- RPC ----------------------------------------------------------------------------------------
+
+    def _handlers(self) -> dict:
+        return {
+            "status": lambda p: self.status(),
+            "session.start": self._session_start,
+            "session.pause": lambda p: self._transition(self.sm.pause),
+            "session.resume": lambda p: self._transition(self.sm.resume),
+            "session.abort": self._session_abort,
+            "corners.set": self._corners_set,
+            "template.load": self._template_load,
+            "params.get": lambda p: {"params": {n: {"value": self.params[n], "unit": TUNABLE_PARAMS[n][0]}
+                                                for n in p.get("names", list(TUNABLE_PARAMS))}},
+            "params.set": self._params_set,
+            "estop.reset": self._estop_reset,
+            "tool.confirm": self._tool_confirm,
+        }
+
+    def status(self) -> dict:
+        proc = self.procedure
+        trip = proc.runner.core.supervisor.trip if proc else None
+        return {"state": self.sm.state.value, "paused_from": self.sm.paused_from.value if self.sm.paused_from else None,
+                "fault_reason": self.sm.fault_reason, "tool": self.tool, "awaiting_tool": self.awaiting_tool,
+                "operation_id": self.operation_id, "progress": self.progress,
+                "safety": {"tripped": trip is not None, "reason": trip.reason.value if trip else None},
+                "report": self.report, "report_dir": self.report_dir, "sessions": self.session_count,
+                "template": self.template_name, "simulation": self.sim}
+
+    def _transition(self, fn) -> dict:
+        from rus_service.scan_state import InvalidTransition
+
+        try:
+            fn()
+        except InvalidTransition as exc:
+            raise InvalidState(str(exc)) from None
+        return {"state": self.sm.state.value}
+
+    def _require_idle(self, what: str) -> None:
+        if self.sm.running:
+            raise InvalidState(f"{what} is not allowed while a session runs (state {self.sm.state.value})")
+
+    def _session_start(self, params: dict) -> dict:
+        from rus_service.scan_state import InvalidTransition
+
+        with self._lock:
+            self._require_idle("session.start")
+            try:
+                self.sm.check_start()
+            except InvalidTransition as exc:
+                raise InvalidState(str(exc)) from None
+            corners = None
+            if params["corners_source"] == "operator":
+                corners = np.asarray(params["corners_m"], dtype=float) if "corners_m" in params else self.corners
+                if corners is None:
+                    raise InvalidState("corners_source 'operator' needs corners: call corners.set first or pass corners_m")
+            seed = int(params.get("seed", self.config.sim.seed + self.session_count))
+            random_pose = bool(params.get("phantom_pose_random", self.config.sim.random_pose))
+            self.operation_id = uuid.uuid4().hex[:12]
+            self.report = self.report_dir = None
+            self._progress = OperationProgress(self.progress_pub, self.operation_id)
+            self.session_count += 1
+            session_dir = self.out_dir / f"session_{self.session_count:03d}"
+            self.worker = threading.Thread(target=self._run_session, name="scan-session", daemon=True,
+                                           args=(session_dir, corners, int(params.get("lines", 8)), seed, random_pose))
+            self.worker.start()
+            return {"accepted": True, "operation_id": self.operation_id}
+
+    def _session_abort(self, params: dict) -> dict:
+        from rus_service.scan_state import InvalidTransition
+
+        proc = self.procedure
+        if proc is None or not self.sm.running or self.sm.state == ScanState.ABORTING:
+            raise InvalidState(f"nothing to abort in {self.sm.state.value}")
+        try:
+            proc.request_abort()
+        except InvalidTransition as exc:
+            raise InvalidState(str(exc)) from None
+        self._tool_confirmed.set()
+        return {"state": self.sm.state.value}
+
+    def _corners_set(self, params: dict) -> dict:
+        self._require_idle("corners.set")
+        self.corners = np.asarray(params["corners_m"], dtype=float)
+        return {"corners_m": self.corners.tolist()}
+
+    def _template_load(self, params: dict) -> dict:
+        self._require_idle("template.load")
+        name = params["name"]
+        path = Path(name)
+        if path.suffix == ".npz":
+            try:
+                self.template = load_template_bundle(path)
+            except ValueError as exc:
+                raise InvalidState(str(exc)) from None
+        else:
+            from sim_backend.phantom import PRESET_NAMES
+
+            if name not in PRESET_NAMES:
+                raise InvalidState(f"unknown template {name!r}: a phantom preset {list(PRESET_NAMES)} or a .npz bundle")
+            self.template = build_template_bundle(name)
+        self.template_name = name
+        return {"template": name, "bone_points": len(self.template.bone_2d_m)}
+
+    def _params_set(self, params: dict) -> dict:
+        self._require_idle("params.set")
+        self.params[params["name"]] = float(params["value"])
+        return {"name": params["name"], "value": self.params[params["name"]]}
+
+    def _estop_reset(self, params: dict) -> dict:
+        proc = self.procedure
+        if self.sm.state != ScanState.FAULT:
+            raise InvalidState(f"nothing to reset in {self.sm.state.value}")
+        if proc is not None:
+            try:
+                proc.runner.core.reset(proc.runner.t_s)
+            except ValueError as exc:
+                raise InvalidState(str(exc)) from None
+        self.sm.reset("operator reset")
+        return {"state": self.sm.state.value}
+
+    def _tool_confirm(self, params: dict) -> dict:
+        if self.awaiting_tool is None:
+            raise InvalidState("no tool change is pending")
+        if params["tool"] != self.awaiting_tool:
+            raise InvalidState(f"the session waits for the {self.awaiting_tool!r}, not {params['tool']!r}")
+        self._tool_confirmed.set()
+        return {"tool": params["tool"]}
+
+    # --- the session --------------------------------------------------------------------------------
+
+    def _default_param(self, name: str) -> float:
+        scan = self.config.scan
+        return {"tactile_force_n": scan.force_n, "probe_force_n": scan.force_n,
+                "sweep_speed_m_s": scan.speed_mm_s * 1e-3, "us_scan_speed_m_s": 5e-3, "approach_speed_m_s": 0.005,
+                "lift_height_m": 0.03, "contact_force_limit_n": self.config.control.max_force_n,
+                "fan_tilt_max_rad": np.radians(30.0), "us_image_rate_hz": self.config.publish.image_rate_hz}[name]
+
+    def _confirm_tool(self, tool: str) -> bool:
+        self.awaiting_tool = tool
+        self._tool_confirmed.clear()
+        self.event("warning", "TOOL_CHANGE_REQUIRED", f"mount the {tool} and confirm with tool.confirm")
+        self._tool_confirmed.wait()
+        self.awaiting_tool = None
+        confirmed = not self.procedure.abort_event.is_set() and not self._stop.is_set()
+        if confirmed:
+            self.tool = tool
+        return confirmed
+
+    def _run_session(self, session_dir: Path, corners, lines: int, seed: int, random_pose: bool) -> None:
+        from sim_backend.sim_session import build_sim_session, session_metrics
+
+        try:
+            if self.template is None:
+                self.template = build_template_bundle(self.template_name)
+            cell, runner, devices = build_sim_session(self.config.sim.phantom, seed, random_pose)
+            self.tool = "indenter"
+            runner.recorders.append(self._record_cycle)
+            options = SessionOptions(corners_base=corners, force_n=self.params["tactile_force_n"],
+                                     speed_m_s=self.params["sweep_speed_m_s"], lines=lines,
+                                     confirm_tool_change=self._confirm_tool, on_progress=self._on_progress,
+                                     on_data=self._on_data)
+            from rus_service.perception.shipped import load_shipped_classifier
+
+            self.procedure = ScanProcedure(runner, devices, self.template, self.sm, options,
+                                           classifier=load_shipped_classifier())
+            result = self.procedure.run()
+            metrics = session_metrics(cell, self.template, result)
+            from rus_service.report import write_session_report
+
+            meta = {"robot": self.robot, "seed": seed, "phantom": self.config.sim.phantom, "random_pose": random_pose,
+                    "final_state": self.sm.state.value, "fault_reason": self.sm.fault_reason}
+            self.report = write_session_report(session_dir, result, self.template, metrics=metrics, meta=meta)
+            self.report_dir = str(session_dir)
+            ok = self.sm.state == ScanState.DONE
+            self._progress.finish(self.sm.state.value, ok, time.monotonic(), message=self.sm.fault_reason or "")
+            self.event("info" if ok else "error", "SESSION_END", f"session ended in {self.sm.state.value}")
+        except Exception as exc:   # noqa: BLE001 - a session error must end in FAULT, not kill the daemon
+            if self.sm.state not in (ScanState.FAULT, ScanState.IDLE, ScanState.DONE):
+                self.sm.fault(f"internal error: {exc}")
+            self.event("error", "SESSION_ERROR", repr(exc))
+            if self._progress is not None:
+                self._progress.finish(self.sm.state.value, False, time.monotonic(), message=repr(exc))
+
+    _progress = None
+
+
+def _image_frame(T_base_probe: np.ndarray, shape, spacing_m: float) -> list:
+    """T_base_image: the image frame (u right, v down, origin at the top-left pixel, m) in base."""
+    T = np.eye(4)
+    T[:3, 3] = (-shape[1] * spacing_m / 2.0, 0.0, 0.0)   # image origin: the face's left end, probe frame
+    T_pi = np.eye(4)
+    T_pi[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]   # u -> probe x, v -> probe z
+    return (T_base_probe @ T @ T_pi).tolist()
+
+
+def run_daemon(config: Config, out_dir: Path, sim: bool) -> int:
+    daemon = Daemon(config, out_dir, sim)
+    daemon.start_recorder()
+    signal.signal(signal.SIGTERM, lambda *_: daemon.stop())
+    signal.signal(signal.SIGINT, lambda *_: daemon.stop())
+    daemon.serve_forever()
+    return 0
+
+

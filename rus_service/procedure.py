@@ -1,0 +1,486 @@
+"""The whole scan session of the seed paper, stage by stage, driving the scan state machine.
+
+PREPARE (bias the F/T in free space, check the template) -> PLAN_TACTILE (corners from the RGB-D point
+cloud or the operator -> the eight parallel lines on the surface) -> TACTILE_SWEEP (each line:
+approach, constant-force sweep, lift; the bone classifier runs on the signal) -> STERNUM_PATHS (three
+more sweeps through the gap minima) -> TACTILE_CLOUD -> REGISTER (rigid CPD of the template bone cloud
+to the tactile cloud) -> PLAN_US (the template's intercostal path mapped to the patient) -> US_SCAN
+(tool change to the probe, operator-confirmed; the path at 3 N with B-mode; a fan motion at every
+bone <-> target transition) -> RECONSTRUCT (the target's surface from the segmented, tracked frames)
+-> DONE.
+
+The procedure sees the robot through a motion runner (`run(primitive)`, `observation()`, `set_gains`,
+`bias_ft`, `core`) and the other devices through `Devices`. Between control cycles it honours pause
+(hold where the tool is; the primitive continues from where it stopped on resume) and abort (safe
+retract, then IDLE); a safety trip ends the session in FAULT with the supervisor's reason (the control
+core has already started its retract).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from rus_service.control.impedance import hold_gains, scan_gains
+from rus_service.control.motion import Approach, Dwell, LinearMove, Primitive, Sweep, Tilt
+from rus_service.control.tactile_sweep import run_tactile_sweep
+from rus_service.perception.tactile_signal import resample_sweep
+from rus_service.perception.ultrasound import FanMotionTrigger, View, classify_frame_view
+from rus_service.planning.cpd import RegistrationRefused, register_rigid_cpd
+from rus_service.planning.intercostal import apply_transform, fan_tilt_angle
+from rus_service.planning.registration_eval import phantom_frame_from_corners, planar
+from rus_service.planning.scan_template import ScanTemplate, load_scan_template
+from rus_service.planning.surface_mapping import corners_from_point_cloud, map_template_to_surface
+from rus_service.planning.tactile_cloud import Sweep as TactileSweep
+from rus_service.planning.tactile_cloud import TactileCloud, sternum_paths, tactile_cloud
+from rus_service.scan_state import ScanState, ScanStateMachine
+from rus_service.template_bundle import TARGET_BAND_M, TARGET_MIN_HEIGHT_M, TemplateBundle
+
+ABOVE_SURFACE_M = 0.012        # start of every approach, above the corner plane
+N_REGISTRATION_POINTS = 1500
+RGBD_POINTS = 30000
+BMODE_PERIOD_CYCLES = 100      # frames classified at 10 Hz of robot time (0.5 mm apart at 5 mm/s)
+US_SPEED_M_S = 5e-3
+FAN_MIN_RUN = 3                # frames that confirm a view before a transition counts
+
+
+class SessionAborted(Exception):
+    pass
+
+
+class SessionFault(Exception):
+    pass
+
+
+class Devices(Protocol):
+    pixel_spacing_m: float
+
+    def depth_points_base(self) -> np.ndarray:
+        """(N, 3) RGB-D point cloud of the workspace in the base frame, m (NaN-free)."""
+
+    def bmode_frame(self) -> tuple[int, float, np.ndarray, np.ndarray]:
+        """(sequence, t_s, uint8 image, T_base_probe at capture) of the newest ultrasound frame."""
+
+    def change_tool(self, tool: str) -> None: ...
+
+
+@dataclass
+class SessionOptions:
+    corners_base: np.ndarray | None = None      # operator corners (4, 3); None: from the RGB-D cloud
+    force_n: float = 3.0
+    speed_m_s: float = 4.86e-3
+    lines: int = 8                               # how many of the eight parallel lines to sweep
+    drop_lines: tuple[str, ...] = ()
+    fan_l_adj_m: float = 0.010
+    confirm_tool_change: Callable[[str], bool] = lambda tool: True
+    on_progress: Callable[[str, float, str], None] = lambda stage, fraction, message: None
+    on_data: Callable[[str, dict], None] = lambda topic, payload: None
+
+
+@dataclass
+class SessionResult:
+    corners_base: np.ndarray | None = None
+    rib_sweeps: list = field(default_factory=list)         # TactileSweep per line (base frame)
+    sternum_sweeps: list = field(default_factory=list)
+    cloud: TactileCloud | None = None
+    T_scan_template: np.ndarray | None = None              # 3x3, the registration (template -> scan frame)
+    registration: dict = field(default_factory=dict)
+    path_template: np.ndarray | None = None                # (2, 3) template path start, end
+    path_base: np.ndarray | None = None                    # (2, 3) mapped start, end (base frame)
+    frames: list = field(default_factory=list)             # (t_s, T_base_probe, view, centroid_px or None)
+    fan_motions: list = field(default_factory=list)
+    target_points_base: np.ndarray | None = None
+    stage_s: dict = field(default_factory=dict)
+    signals: list = field(default_factory=list)            # per line: (s_m, depth_m, is_bone) for the report
+
+
+class ProcedureRunner:
+    """The motion runner with the session's pause/abort/trip checks between cycles."""
+
+    def __init__(self, runner, sm: ScanStateMachine, abort: threading.Event, resume: threading.Event):
+        self.runner = runner
+        self.sm = sm
+        self.abort = abort
+        self.resume = resume
+        self.recorders = runner.recorders
+
+    @property
+    def core(self):
+        return self.runner.core          # follows a tool change
+
+    @property
+    def t_s(self) -> float:
+        return self.runner.t_s
+
+    def observation(self):
+        return self.runner.observation()
+
+    def bias_ft(self, duration_s: float = 0.2) -> None:
+        self.runner.bias_ft(duration_s)
+
+    def checkpoint(self, T_hold: np.ndarray) -> None:
+        trip = self.core.supervisor.trip
+        if trip is not None:
+            raise SessionFault(f"{trip.reason.value}: {trip.detail}")
+        if self.abort.is_set():
+            raise SessionAborted("operator abort")
+        while self.sm.state == ScanState.PAUSED:       # hold still; the primitive is frozen
+            if self.abort.is_set():
+                raise SessionAborted("operator abort while paused")
+            self.runner.cycle(T_hold)
+            if self.core.supervisor.trip is not None:
+                raise SessionFault(f"{self.core.supervisor.trip.reason.value}: {self.core.supervisor.trip.detail}")
+            self.resume.wait(0.0)
+
+    def cycle(self, T: np.ndarray):
+        self.checkpoint(T)
+        return self.runner.cycle(T)
+
+    def run(self, primitive: Primitive, max_s: float) -> str:
+        t_end = self.t_s + max_s
+        T = self.core.controller.T_base_tool_d
+        while primitive.outcome is None:
+            self.checkpoint(T)
+            if self.t_s >= t_end:
+                return "timeout"
+            T = primitive.update(self.observation())
+            self.runner.cycle(T)
+        self.checkpoint(T)
+        return primitive.outcome
+
+
+def untwisted_pose(model, T_base_tool: np.ndarray, q_hint: np.ndarray) -> np.ndarray:
+    """The same tool pose turned about the tool axis so that joint A7 sits mid-range (axisymmetric tool)."""
+    q = model.solve_ik(T_base_tool, q_hint)
+    q[6] = 0.0
+    return model.T_base_frame(q, "tool")
+
+
+def probe_pose_along(p_base: np.ndarray, n_out: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Probe pose: z into the tissue (-n_out), elevation y along the scan direction, aperture x across it,
+    so that the image planes cut across the path (frames over a rib are shadowed, over a gap not)."""
+    z = -n_out / np.linalg.norm(n_out)
+    y = direction - (direction @ z) * z
+    y /= np.linalg.norm(y)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+    T[:3, 3] = p_base
+    return T
+
+
+class ScanProcedure:
+    def __init__(self, runner, devices: Devices, template: TemplateBundle, sm: ScanStateMachine,
+                 options: SessionOptions | None = None, scan_template: ScanTemplate | None = None,
+                 classifier=None):
+        self.abort_event = threading.Event()
+        self.resume_event = threading.Event()
+        self.runner = ProcedureRunner(runner, sm, self.abort_event, self.resume_event)
+        self.devices = devices
+        self.template = template
+        self.sm = sm
+        self.options = options or SessionOptions()
+        self.scan_template = scan_template or load_scan_template()
+        if classifier is None:
+            from rus_service.perception.bone_baseline import HysteresisBaseline
+            classifier = HysteresisBaseline()
+        self.classifier = classifier
+        self.result = SessionResult()
+        self._n_out = np.array([0.0, 0.0, 1.0])
+        self._stage_t0 = 0.0
+
+    # --- orchestration ------------------------------------------------------------------------------
+
+    def _stage(self, state: ScanState, reason: str) -> None:
+        now = time.perf_counter()
+        if self._stage_t0:
+            self.result.stage_s[self.sm.state.value] = now - self._stage_t0
+        self._stage_t0 = now
+        self.sm.advance(state, reason)
+        self.options.on_progress(state.value, 0.0, reason)
+
+    def run(self) -> SessionResult:
+        """The whole session; returns the result (also on abort/fault, with what was reached)."""
+        try:
+            self._stage(ScanState.PREPARE, "session started")
+            self.prepare()
+            self._stage(ScanState.PLAN_TACTILE, "template loaded, F/T biased")
+            lines = self.plan_tactile()
+            self._stage(ScanState.TACTILE_SWEEP, f"{len(lines)} lines mapped onto the surface")
+            self.tactile_sweeps(lines)
+            self._stage(ScanState.STERNUM_PATHS, f"{len(self.result.rib_sweeps)} lines swept")
+            self.sternum_sweeps()
+            self._stage(ScanState.TACTILE_CLOUD, f"{len(self.result.sternum_sweeps)} sternum paths swept")
+            self.build_cloud()
+            self._stage(ScanState.REGISTER, f"tactile cloud of {len(self.result.cloud.points_scan)} points")
+            self.register()
+            self._stage(ScanState.PLAN_US, "registered")
+            self.plan_us()
+            self._stage(ScanState.US_SCAN, "intercostal path mapped")
+            self.us_scan()
+            self._stage(ScanState.RECONSTRUCT, f"{len(self.result.frames)} frames")
+            self.reconstruct()
+            self._stage(ScanState.DONE, "session complete")
+        except SessionAborted as exc:
+            if self.sm.state != ScanState.ABORTING:
+                self.sm.abort(str(exc))
+            self.retract()
+            self.sm.aborted_done("retracted after abort")
+        except SessionFault as exc:
+            self.sm.fault(str(exc))
+        except RegistrationRefused as exc:
+            self.result.registration = {"refused": exc.reason}
+            self.retract_safely()
+            self.sm.fault(f"registration refused: {exc.reason}")
+        return self.result
+
+    def request_abort(self) -> None:
+        self.sm.abort("operator abort")
+        self.abort_event.set()
+
+    def retract(self) -> None:
+        """Abort: lift along the tool axis with stiff gains, then hold (never leaves the tool pressing)."""
+        run = self.runner.runner
+        run.core.set_gains(hold_gains(), blend_s=0.0)
+        T = run.observation().T_base_tool
+        T_up = T.copy()
+        T_up[:3, 3] -= 0.04 * T[:3, 2]
+        run.run(LinearMove(T, T_up, v_max_m_s=0.02), max_s=10.0)
+
+    def retract_safely(self) -> None:
+        if self.runner.core.supervisor.trip is None:
+            self.retract()
+
+    # --- stages -------------------------------------------------------------------------------------
+
+    def prepare(self) -> None:
+        if len(self.template.bone_2d_m) < 100:
+            raise SessionFault("template has too few bone points")
+        self.runner.bias_ft()
+
+    def plan_tactile(self) -> list:
+        if self.options.corners_base is not None:
+            corners = np.asarray(self.options.corners_base, dtype=float)
+        else:
+            points = self.devices.depth_points_base()
+            if len(points) > RGBD_POINTS:            # RANSAC needs far fewer than a depth image holds
+                points = points[np.random.default_rng(0).choice(len(points), RGBD_POINTS, replace=False)]
+            corners = corners_from_point_cloud(points, cranial_hint_base=(0.0, 1.0, 0.0))
+        self.result.corners_base = corners
+        template = self.scan_template.without(*self.options.drop_lines)
+        lines = [l for l in map_template_to_surface(template, corners) if l.kind == "parallel"][: self.options.lines]
+        self._n_out = -lines[0].R_base_tool[:, 2]
+        self.options.on_data("path_planned", {"lines_base_m": [[l.p_start_base.tolist(), l.p_end_base.tolist()] for l in lines],
+                                              "corners_base_m": corners.tolist()})
+        return lines
+
+    def _sweep_line(self, name: str, T_above: np.ndarray, direction: np.ndarray, length: float,
+                    path_base: np.ndarray | None = None) -> TactileSweep:
+        rec = run_tactile_sweep(self.runner, T_above, direction, length, force_n=self.options.force_n,
+                                speed_m_s=self.options.speed_m_s, path_base=path_base)
+        if rec.outcome != "done":
+            self.runner.checkpoint(self.runner.core.controller.T_base_tool_d)
+            raise SessionFault(f"sweep {name} ended with {rec.outcome}")
+        a = rec.arrays()
+        sweep = resample_sweep(a["p_base_tool"], a["axis_base_tool"], a["t_s"], a["wrench_tool"])
+        detection = self.classifier.classify_depth(sweep.depth_m)
+        self.result.signals.append((name, sweep.s_m, sweep.depth_m, detection.is_bone))
+        return TactileSweep(sweep.p_tip, detection.is_bone, name)
+
+    def tactile_sweeps(self, lines) -> None:
+        model = self.runner.core.model
+        for k, line in enumerate(lines):
+            T0 = line.T_base_tool(0.0)
+            T0[:3, 3] += ABOVE_SURFACE_M * self._n_out
+            T0 = untwisted_pose(model, T0, self._q())
+            direction = line.p_end_base - line.p_start_base
+            self.result.rib_sweeps.append(self._sweep_line(line.name, T0, direction, float(np.linalg.norm(direction))))
+            self.options.on_progress(ScanState.TACTILE_SWEEP.value, (k + 1) / len(lines), f"line {line.name} done")
+
+    def sternum_sweeps(self) -> None:
+        rib_cloud = tactile_cloud(self.result.rib_sweeps)
+        paths = sternum_paths(self.result.rib_sweeps, rib_cloud)
+        model = self.runner.core.model
+        for k, path in enumerate(paths):
+            w = np.asarray(path.waypoints, dtype=float)
+            T0 = np.eye(4)
+            T0[:3, :3] = self.result_line_rotation(w[-1] - w[0])
+            T0[:3, 3] = w[0] + (ABOVE_SURFACE_M + 0.005) * self._n_out
+            T0 = untwisted_pose(model, T0, self._q())
+            self.result.sternum_sweeps.append(
+                self._sweep_line(f"S{k + 1}", T0, w[-1] - w[0], float(np.linalg.norm(w[-1] - w[0])), path_base=w))
+            self.options.on_progress(ScanState.STERNUM_PATHS.value, (k + 1) / len(paths), f"sternum path S{k + 1} done")
+
+    def result_line_rotation(self, direction: np.ndarray) -> np.ndarray:
+        z = -self._n_out
+        x = direction - (direction @ z) * z
+        x /= np.linalg.norm(x)
+        return np.column_stack([x, np.cross(z, x), z])
+
+    def build_cloud(self) -> None:
+        self.result.cloud = tactile_cloud(self.result.rib_sweeps, self.result.sternum_sweeps)
+        cloud = self.result.cloud
+        pts = cloud.frame.to_frame(np.column_stack([cloud.points_scan, np.zeros(len(cloud.points_scan))]))
+        self.options.on_data("tactile_cloud", {"points_m": pts, "labels": cloud.band_index.tolist()})
+
+    def register(self) -> None:
+        cloud = self.result.cloud
+        X = cloud.points_scan
+        rng = np.random.default_rng(0)
+        if len(X) > N_REGISTRATION_POINTS:
+            X = X[rng.choice(len(X), N_REGISTRATION_POINTS, replace=False)]
+        T_scan_base = np.linalg.inv(cloud.frame.T_frame_scan)
+        T_prior = planar(T_scan_base @ phantom_frame_from_corners(self.result.corners_base))
+        t0 = time.perf_counter()
+        reg = register_rigid_cpd(X, self.template.bone_2d_m, T_prior, rib_pitch_m=self.template.rib_pitch_m,
+                                 shift_axis_data=T_prior[:2, :2] @ [0.0, 1.0])
+        self.result.T_scan_template = reg.T_data_template
+        self.result.registration = {"register_s": time.perf_counter() - t0, "likelihood_gap": reg.likelihood_gap,
+                                    "explained_fraction": reg.explained_fraction}
+        Y = apply_transform(reg.T_data_template, self.template.bone_2d_m)
+        self.options.on_data("template_registered",
+                             {"points_m": cloud.frame.to_frame(np.column_stack([Y, np.zeros(len(Y))]))})
+
+    def template_to_base(self, points_template: np.ndarray) -> np.ndarray:
+        """Template-frame points (K, 2 or 3; top view used) to base: through the registration into the scan
+        frame, lifted onto the scan plane."""
+        p2 = apply_transform(self.result.T_scan_template, np.asarray(points_template, dtype=float)[:, :2])
+        return self.result.cloud.frame.to_frame(np.column_stack([p2, np.zeros(len(p2))]))
+
+    def plan_us(self) -> None:
+        self.result.path_template = np.vstack([self.template.path_start_m, self.template.path_end_m])
+        self.result.path_base = self.template_to_base(self.result.path_template)
+        self.options.on_data("path_mapped", {"waypoints_m": self.result.path_base, "normal_base": self._n_out})
+
+    def us_scan(self) -> None:
+        if not self.options.confirm_tool_change("probe"):
+            raise SessionAborted("the operator did not confirm the tool change")
+        run = self.runner
+        run.core.set_gains(hold_gains(), blend_s=0.2)
+        T = run.observation().T_base_tool
+        T_up = T.copy()
+        T_up[:3, 3] += 0.06 * self._n_out
+        run.run(LinearMove(T, T_up), max_s=10.0)
+        self.devices.change_tool("probe")
+        self.runner.runner.tool_changed("probe")     # the control model, F/T load and bias of the new tool
+        start, end = self.result.path_base
+        direction = end - start
+        length = float(np.linalg.norm(direction))
+        T_above = probe_pose_along(start + ABOVE_SURFACE_M * self._n_out, self._n_out, direction)
+        T_flip = T_above @ np.diag([-1.0, -1.0, 1.0, 1.0])       # the probe turned by 180 deg: same image plane
+        q = self._q()
+        model = run.core.model
+        T_above = min((T_above, T_flip), key=lambda T: abs(model.solve_ik(T, q)[6]))
+        run.core.set_gains(hold_gains(), blend_s=0.2)
+        if run.run(LinearMove(run.observation().T_base_tool, T_above), max_s=20.0) != "arrived":
+            raise SessionFault("could not reach the start of the ultrasound path")
+        if run.run(Approach(T_above, force_threshold_n=0.5 * self.options.force_n), max_s=20.0) != "contact":
+            raise SessionFault("no contact at the start of the ultrasound path")
+        T_contact = run.observation().T_base_tool
+        run.core.set_gains(scan_gains(self.options.force_n), blend_s=0.3)
+        run.run(Dwell(T_contact, 0.8, run.t_s), max_s=2.0)
+        sweep = Sweep(T_contact, direction, length, US_SPEED_M_S)
+        trigger = FanMotionTrigger(FAN_MIN_RUN)
+        cycles = 0
+        T = T_contact
+        while sweep.outcome is None:
+            run.checkpoint(T)
+            T = sweep.update(run.observation())
+            run.runner.cycle(T)
+            cycles += 1
+            if cycles % BMODE_PERIOD_CYCLES:
+                continue
+            view, centroid = self._capture()
+            transition = trigger.update(view)
+            if transition is not None:
+                self._fan_motion(transition, direction, centroid)
+            self.options.on_progress(ScanState.US_SCAN.value, sweep.progress, "scanning")
+        run.core.set_gains(hold_gains(), blend_s=0.3)
+        T_end = run.observation().T_base_tool
+        T_up = T_end.copy()
+        T_up[:3, 3] -= 0.04 * T_end[:3, 2]
+        run.run(LinearMove(T_end, T_up), max_s=10.0)
+
+    def _capture(self):
+        seq, t_s, image, T_base_probe = self.devices.bmode_frame()
+        fv = classify_frame_view(image, self.devices.pixel_spacing_m, target_band_m=TARGET_BAND_M,
+                                 min_target_height_m=TARGET_MIN_HEIGHT_M)
+        seg = fv.target
+        view = fv.view
+        self.result.frames.append((t_s, T_base_probe, view.value, seg, fv.bone.columns))
+        self.options.on_data("us_image", {"image": image, "seq": seq, "t_s": t_s, "T_base_image": T_base_probe})
+        return view, (seg.centroid_px if seg.found else None)
+
+    def _fan_motion(self, transition, direction: np.ndarray, centroid_px) -> None:
+        """Seed paper Sec. III-D-2: move by L_adj into the gap, tilt by theta towards the hidden target,
+        image, tilt back and return; the sweep then continues from where it was."""
+        run = self.runner
+        leaving_bone = transition.from_view == View.BONE      # the hidden part lies behind: move on, look back
+        l_adj = self.options.fan_l_adj_m if leaving_bone else -self.options.fan_l_adj_m
+        c_h_px = centroid_px[1] if centroid_px is not None else self.template.target_depth_m / self.devices.pixel_spacing_m
+        theta = fan_tilt_angle(l_adj, c_h_px, self.devices.pixel_spacing_m)
+        T_here = run.observation().T_base_tool
+        move = Sweep(T_here, direction * np.sign(l_adj), abs(l_adj), US_SPEED_M_S * 2)
+        run.run(move, max_s=10.0)
+        T_moved = run.observation().T_base_tool
+        # Rotating about the aperture axis (tool x) turns the beam along the elevation (scan) direction.
+        tilt = Tilt(T_moved, np.sign(-l_adj * (T_moved[:3, 1] @ direction)) * abs(theta), axis_tool=(1.0, 0.0, 0.0))
+        n_frames = 0
+        while tilt.outcome is None:
+            T = tilt.update(run.observation())
+            run.cycle(T)
+            n_frames += 1
+            if n_frames % BMODE_PERIOD_CYCLES == 0:
+                self._capture()
+        for _ in range(5):                          # image at the full tilt
+            for _ in range(BMODE_PERIOD_CYCLES):
+                run.cycle(T)
+            self._capture()
+        run.run(Tilt(run.observation().T_base_tool, -tilt.angle, axis_tool=(1.0, 0.0, 0.0)), max_s=10.0)
+        back = Sweep(run.observation().T_base_tool, -direction * np.sign(l_adj), abs(l_adj), US_SPEED_M_S * 2)
+        run.run(back, max_s=10.0)
+        self.result.fan_motions.append({"t_s": run.t_s, "l_adj_m": l_adj, "theta_rad": float(theta),
+                                        "from": transition.from_view.value, "to": transition.to_view.value})
+
+    def reconstruct(self) -> None:
+        """The target's outline in every frame that shows it, placed in the base frame by the probe pose.
+
+        Only true boundary pixels count: an outline pixel on the search band's limits or next to a
+        shadowed (bone) column is where the view ended, not where the target does.
+        """
+        pts = []
+        s = self.devices.pixel_spacing_m
+        r0, r1 = int(TARGET_BAND_M[0] / s), int(TARGET_BAND_M[1] / s) - 1
+        for t_s, T_base_probe, view, seg, bone_columns in self.result.frames:
+            if seg is None or not seg.found:
+                continue
+            mask = seg.mask
+            edge = mask & ~_eroded(mask)
+            blocked = np.zeros_like(mask)
+            blocked[: r0 + 2] = blocked[r1 - 1:] = True
+            shadow = _dilated_columns(bone_columns, 3)
+            blocked[:, shadow] = True
+            blocked[:, :3] = blocked[:, -3:] = True
+            v, u = np.nonzero(edge & ~blocked)
+            x = (u + 0.5) * s - mask.shape[1] * s / 2.0
+            z = (v + 0.5) * s
+            p_probe = np.column_stack([x, np.zeros_like(x), z])
+            pts.append(p_probe @ T_base_probe[:3, :3].T + T_base_probe[:3, 3])
+        self.result.target_points_base = np.vstack(pts) if pts else np.zeros((0, 3))
+
+    def _q(self) -> np.ndarray:
+        return self.runner.runner.q()
+
+
+def _eroded(mask: np.ndarray) -> np.ndarray:
+    from scipy import ndimage
+
+    return ndimage.binary_erosion(mask)
+
+
+def _dilated_columns(columns: np.ndarray, width: int) -> np.ndarray:
+    from scipy import ndimage
+
+    return ndimage.binary_dilation(np.asarray(columns, dtype=bool), iterations=width)

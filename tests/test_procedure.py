@@ -1,0 +1,64 @@
+"""The scan procedure in lock-step on the simulated cell: pause/resume and abort in the middle of a sweep."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from rus_service.procedure import ScanProcedure, SessionOptions
+from rus_service.scan_state import ScanState, ScanStateMachine
+from rus_service.template_bundle import build_template_bundle
+from sim_backend.sim_session import build_sim_session
+
+
+@pytest.fixture(scope="module")
+def template():
+    return build_template_bundle("C")
+
+
+def start_procedure(template, on_progress):
+    cell, runner, devices = build_sim_session("C", seed=2)
+    sm = ScanStateMachine()
+    proc = ScanProcedure(runner, devices, template, sm, SessionOptions(on_progress=on_progress))
+    return cell, runner, sm, proc
+
+
+def test_pause_holds_then_the_line_continues_from_where_it_stopped(template):
+    """Pause in the middle of the first line: the tool holds (still pressing at 3 N, no travel), and
+    resume continues the same line; then abort ends in IDLE after a safe retract."""
+    events = []
+    cell = runner = sm = proc = None
+
+    def on_progress(stage, fraction, message):
+        events.append((stage, message))
+
+    cell, runner, sm, proc = start_procedure(template, on_progress)
+    positions = []
+    paused = {"done": False}
+
+    def watch(snap, out):
+        if sm.state == ScanState.TACTILE_SWEEP and not paused["done"] and len(runner.recorders) > 1:
+            paused["done"] = True          # inside the constant-force part of line 1
+            sm.pause("test pause")
+        if sm.state == ScanState.PAUSED:
+            positions.append(out.T_base_tool[:3, 3].copy())
+            if len(positions) == 500:      # 0.5 s of robot time paused
+                sm.resume("test resume")
+        if sm.state == ScanState.TACTILE_SWEEP and len(positions) >= 500 and len(runner.recorders) > 1:
+            if cell.last_contact.in_contact and snap.t_s > watch.resume_t + 1.0:
+                proc.request_abort()
+        if sm.state == ScanState.TACTILE_SWEEP and len(positions) == 500 and watch.resume_t == 0.0:
+            watch.resume_t = snap.t_s
+    watch.resume_t = 0.0
+
+    runner.recorders.append(watch)
+    proc.run()
+    travel = np.linalg.norm(np.asarray(positions[-1]) - positions[0])
+    assert travel < 1e-3, "the tool moved while paused"
+    states = [t.state for t in sm.history]
+    assert states[:4] == [ScanState.PREPARE, ScanState.PLAN_TACTILE, ScanState.TACTILE_SWEEP, ScanState.PAUSED]
+    assert states[4] == ScanState.TACTILE_SWEEP                      # resumed into the same stage
+    assert states[-2:] == [ScanState.ABORTING, ScanState.IDLE]
+    assert not cell.last_contact.in_contact, "abort must end with the tool off the surface"
+    assert proc.result.rib_sweeps == []                              # line 1 never completed
