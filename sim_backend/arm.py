@@ -21,6 +21,8 @@ One physics step (`step()`, dt 1 ms) applies, on every joint,
   next step only (the tissue contact of the cell calls it every step); for this rigid, fixed-base chain
   it enters the dynamics exactly as the generalized force J_point(q)^T f = J_tool(q)^T w_ext, which is
   what is applied (cheaper than pybullet's applyExternalForce, and equal to it: tests/test_sim_arm.py).
+  `step_with_tool_wrench` takes that wrench (about the tool origin) and J_tool directly from a caller
+  that already has them (the simulated cell).
 
 pybullet's velocity motors are disabled and its link damping set to zero; its torque commands last one
 step, so the torque is sent every step.
@@ -71,9 +73,13 @@ def _finite_floats(value, shape: tuple[int, ...], name: str, unit: str) -> list[
 class SimArm:
     """iiwa 7 R800 + ATI Gamma + tool in its own pybullet client; implements `ArmBackend`."""
 
-    def __init__(self, tool: str = "indenter", q0=None, delay_cycles: int = 1):
+    def __init__(self, tool: str = "indenter", q0=None, delay_cycles: int = 1, t0_s: float = 0.0):
+        """tool: "indenter" or "probe"; q0: initial joint angles, rad (None: Q_READY_RAD);
+        delay_cycles: actuation delay of torque commands, cycles; t0_s: simulated time at start, s."""
         if not (isinstance(delay_cycles, int) and delay_cycles >= 0):
             raise ValueError(f"delay_cycles must be a non-negative integer, got {delay_cycles!r}")
+        if not (isinstance(t0_s, (int, float)) and math.isfinite(t0_s) and t0_s >= 0):
+            raise ValueError(f"t0_s must be a finite time >= 0, s; got {t0_s!r}")
         self.model = RobotModel(tool, mass_scale=1.0)     # the true model: gravity compensation, kinematics
         q0 = Q_READY_RAD if q0 is None else q0
         self._check_q(q0, "q0")
@@ -103,7 +109,7 @@ class SimArm:
             self.body, _JOINTS, p.VELOCITY_CONTROL, forces=[0.0] * N_JOINTS, physicsClientId=cid
         )
         self._zero = _read_only(np.zeros(N_JOINTS))
-        self._t_s = 0.0
+        self._t_s = float(t0_s)
         self.reset(q0)
 
     # --- lifecycle --------------------------------------------------------------------------------------
@@ -149,6 +155,7 @@ class SimArm:
         self._applied = zero
         self._tau_ext = zero
         self._tau_measured = _read_only(self.model.gravity(q))
+        self._snapshot: ArmSnapshot | None = None     # built on first request after each step
 
     # --- ArmBackend -------------------------------------------------------------------------------------
 
@@ -170,48 +177,82 @@ class SimArm:
 
     def step(self) -> None:
         """Advance the simulation by dt_s with the delayed user torque + gravity compensation - friction."""
+        if not self._forces:
+            self._advance(None, None)
+            return
+        jac, wrench = self._pending_wrench()
+        self._advance(wrench, jac)
+
+    def step_with_tool_wrench(self, wrench_tool_base, jac_tool_base: np.ndarray) -> None:
+        """`step()` with an external load given directly: wrench_tool_base = [f (N); m (Nm)] about the tool
+        origin, base axes, (6,), and jac_tool_base, the 6x7 base-aligned tool Jacobian at the current q
+        (the simulated cell has both from its one kinematics pass per step). Forces queued with
+        `apply_tool_wrench` add to it."""
+        wrench = _finite_floats(wrench_tool_base, (6,), "wrench_tool_base", "N, Nm")
+        if getattr(jac_tool_base, "shape", None) != (6, N_JOINTS):
+            raise ValueError(f"jac_tool_base must be a 6x{N_JOINTS} Jacobian, got shape {np.shape(jac_tool_base)}")
+        if self._forces:
+            _, pending = self._pending_wrench()
+            wrench = [a + b for a, b in zip(wrench, pending)]
+        self._advance(wrench, jac_tool_base)
+
+    def _pending_wrench(self) -> tuple[np.ndarray, tuple[float, ...]]:
+        """(tool Jacobian at q, the queued forces as one wrench about the tool origin, base axes); clears them."""
+        T_base_tool, jac = self.model.kinematics(self._q)
+        ox, oy, oz = T_base_tool[:3, 3].tolist()
+        fx = fy = fz = mx = my = mz = 0.0
+        for (gx, gy, gz), (px, py, pz) in self._forces:
+            rx, ry, rz = px - ox, py - oy, pz - oz
+            fx, fy, fz = fx + gx, fy + gy, fz + gz
+            mx, my, mz = mx + ry * gz - rz * gy, my + rz * gx - rx * gz, mz + rx * gy - ry * gx
+        self._forces = []
+        return jac, (fx, fy, fz, mx, my, mz)
+
+    def _advance(self, wrench_tool_base, jac) -> None:
+        """One physics step; wrench_tool_base: 6 floats about the tool origin (base axes) or None."""
         if self.delay_cycles:
             applied = self._queue[self._head]
             self._queue[self._head] = self._latest
             self._head = (self._head + 1) % self.delay_cycles
         else:
             applied = self._latest
-        q = self._q
-        tau_motor = applied + self.model.gravity(q)
-        if self._forces:
-            T_base_tool, jac = self.model.kinematics(q)
-            ox, oy, oz = T_base_tool[:3, 3].tolist()
-            fx = fy = fz = mx = my = mz = 0.0
-            for (gx, gy, gz), (px, py, pz) in self._forces:     # wrench about the tool origin, base axes
-                rx, ry, rz = px - ox, py - oy, pz - oz
-                fx, fy, fz = fx + gx, fy + gy, fz + gz
-                mx, my, mz = mx + ry * gz - rz * gy, my + rz * gx - rx * gz, mz + rx * gy - ry * gx
-            self._forces = []
-            tau_ext = _read_only(jac.T @ np.array((fx, fy, fz, mx, my, mz)))
+        tau_motor = applied + self.model.gravity(self._q)
+        if wrench_tool_base is not None:
+            tau_ext = jac.T @ np.array(wrench_tool_base)
+            tau_ext.flags.writeable = False
             self._tau_ext = tau_ext
-            self._tau_measured = _read_only(tau_motor - tau_ext)
+            self._tau_measured = tau_motor - tau_ext
             tau_joint = tau_motor + tau_ext - self._friction * self._dq
         else:
             self._tau_ext = self._zero
-            self._tau_measured = _read_only(tau_motor)
+            self._tau_measured = tau_motor
             tau_joint = tau_motor - self._friction * self._dq
+        self._tau_measured.flags.writeable = False
         cid = self._client
         p.setJointMotorControlArray(
             self.body, _JOINTS, p.TORQUE_CONTROL, forces=tau_joint.tolist(), physicsClientId=cid
         )
         p.stepSimulation(physicsClientId=cid)
-        states = p.getJointStates(self.body, _JOINTS, physicsClientId=cid)
-        self._q = _read_only(np.array([s[0] for s in states]))
-        self._dq = _read_only(np.array([s[1] for s in states]))
+        q, dq = [], []
+        for state in p.getJointStates(self.body, _JOINTS, physicsClientId=cid):
+            q.append(state[0])
+            dq.append(state[1])
+        self._q = _read_only(np.array(q))
+        self._dq = _read_only(np.array(dq))
         self._applied = applied
         self._t_s += DT_S
+        self._snapshot = None
 
     def arm_snapshot(self) -> ArmSnapshot:
-        """Measured state after the last step (arrays are read-only and not reused)."""
-        return ArmSnapshot(
-            t_s=self._t_s, q=self._q, dq=self._dq, tau_measured=self._tau_measured, tau_ext=self._tau_ext,
-            tau_commanded=self._applied,
-        )
+        """Measured state after the last step (arrays are read-only and not reused by later steps; the
+        same snapshot object is returned until the next step or reset)."""
+        snap = self._snapshot
+        if snap is None:
+            snap = self._snapshot = ArmSnapshot(
+                t_s=self._t_s, q=self._q, dq=self._dq, tau_measured=self._tau_measured, tau_ext=self._tau_ext,
+                tau_commanded=self._applied,
+            )
+        return snap
 
     # --- ground truth -----------------------------------------------------------------------------------
 

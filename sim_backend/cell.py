@@ -9,6 +9,10 @@ emulators and the in-process lock-step loop drive it alike. One `step()` is one 
    own gravity compensation);
 3. the F/T transducer sampled: contact wrench in the sensor frame + the tool's weight + bias + noise.
 
+One kinematics pass per step (after the physics step: tool and sensor poses, tool Jacobian, tool twist
+J dq) serves the F/T sample, the next step's contact and the generalized contact force J^T w; the
+small per-step 3-vector transforms are done in plain Python floats (cheaper than numpy at this size).
+
 The probe's contact torque is applied as the force at the offset point r = F x M / |F|^2 from the
 face centre, which reproduces the torque component perpendicular to the force (the pressure
 torques); a twist about the force direction (from friction only) is not transmitted.
@@ -23,7 +27,6 @@ import numpy as np
 
 from rus_service.control.ft_compensation import tool_load
 from rus_service.control.iiwa7_urdf import INDENTER_TIP_RADIUS_M, PROBE_APERTURE_M, PROBE_ELEVATION_M
-from rus_service.control.vec3 import cross3
 from sim_backend.arm import Q_READY_RAD, SimArm
 from sim_backend.backend import ArmSnapshot, FTReading
 from sim_backend.ft_sim import FTSim
@@ -31,6 +34,7 @@ from sim_backend.phantom import Phantom, PhantomSpec, load_phantom_spec
 from sim_backend.tissue import Contact, indenter_contact, probe_contact
 
 BMODE_PERIOD_S = 1.0 / 30.0
+_ZERO6 = (0.0,) * 6
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,11 @@ class SimCell:
         spec = config.phantom if isinstance(config.phantom, PhantomSpec) else load_phantom_spec(config.phantom)
         self.phantom = Phantom(spec, config.T_base_phantom, seed=config.seed)
         self._T_phantom_base = np.linalg.inv(self.phantom.T_base_phantom)
+        # the phantom pose as plain floats for the per-step transforms
+        self._R_base_phantom = self.phantom.T_base_phantom[:3, :3].tolist()
+        self._p_base_phantom = self.phantom.T_base_phantom[:3, 3].tolist()
+        self._R_phantom_base = self._T_phantom_base[:3, :3].tolist()
+        self._p_phantom_base = self._T_phantom_base[:3, 3].tolist()
         self.dt_s = 1e-3
         self.last_contact: Contact | None = None
         self._ft_reading: FTReading | None = None
@@ -65,15 +74,14 @@ class SimCell:
         self._build_tool(config.tool, Q_READY_RAD)
 
     def _build_tool(self, tool: str, q) -> None:
-        t_s = getattr(self, "arm", None).arm_snapshot().t_s if hasattr(self, "arm") else 0.0
+        t_s = self.arm.arm_snapshot().t_s if hasattr(self, "arm") else 0.0
         self.tool = tool
-        self.arm = SimArm(tool, q0=q, delay_cycles=self.config.delay_cycles)
-        self.arm._t_s = t_s
+        self.arm = SimArm(tool, q0=q, delay_cycles=self.config.delay_cycles, t0_s=t_s)
         load = tool_load(tool)
         kwargs = {} if self.config.ft_noise_std is None else {"noise_std": self.config.ft_noise_std}
         self.ft = FTSim(load.mass_kg, load.com_sensor_m, seed=self.config.seed, **kwargs)
         self._ft_reading = None
-        self._sample_ft(np.zeros(6))
+        self._sample_ft(None)
 
     # --- set-up -------------------------------------------------------------------------------------
 
@@ -104,7 +112,7 @@ class SimCell:
         """Reset the arm (no dynamics) to the IK solution of a tool pose; returns q."""
         q = self.arm.model.solve_ik(T_base_tool, Q_READY_RAD)
         self.arm.reset(q)
-        self._sample_ft(np.zeros(6))
+        self._sample_ft(None)
         return q
 
     # --- ArmBackend / FTBackend ---------------------------------------------------------------------
@@ -119,45 +127,72 @@ class SimCell:
         return self._ft_reading
 
     def step(self) -> None:
-        T, _, v = self._kin
-        contact = self._contact(T, v)
+        contact = self._contact()
         self.last_contact = contact
-        R = self.phantom.T_base_phantom[:3, :3]
-        wrench_base = np.zeros(6)
-        if contact.in_contact:
-            f_base = R @ contact.force_n
-            m_base = R @ contact.torque_nm
-            p_base = self.phantom.T_base_phantom[:3, :3] @ contact.point_m + self.phantom.T_base_phantom[:3, 3]
-            f2 = float(f_base @ f_base)
-            offset = cross3(f_base, m_base) / f2 if f2 > 1e-12 else np.zeros(3)
-            self.arm.apply_tool_wrench(f_base, p_base + offset)
-            # wrench about the tool tip (base axes), for the F/T
-            wrench_base[:3] = f_base
-            wrench_base[3:] = cross3(p_base + offset - T[:3, 3], f_base)
-        self.arm.step()
-        self._sample_ft(wrench_base)
+        if not contact.in_contact:
+            self.arm.step()
+            self._sample_ft(None)
+            return
+        # the contact wrench in base axes, plain floats (phantom -> base rotation R, offset t)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R_base_phantom
+        fx, fy, fz = contact.force_n.tolist()
+        mx, my, mz = contact.torque_nm.tolist()
+        px, py, pz = contact.point_m.tolist()
+        tx, ty, tz = self._p_base_phantom
+        fx, fy, fz = r00 * fx + r01 * fy + r02 * fz, r10 * fx + r11 * fy + r12 * fz, r20 * fx + r21 * fy + r22 * fz
+        mx, my, mz = r00 * mx + r01 * my + r02 * mz, r10 * mx + r11 * my + r12 * mz, r20 * mx + r21 * my + r22 * mz
+        px, py, pz = (r00 * px + r01 * py + r02 * pz + tx, r10 * px + r11 * py + r12 * pz + ty,
+                      r20 * px + r21 * py + r22 * pz + tz)
+        f2 = fx * fx + fy * fy + fz * fz
+        if f2 > 1e-12:       # application point p + F x M / |F|^2 (see the module docstring)
+            px += (fy * mz - fz * my) / f2
+            py += (fz * mx - fx * mz) / f2
+            pz += (fx * my - fy * mx) / f2
+        ox, oy, oz = self._p_base_tool
+        rx, ry, rz = px - ox, py - oy, pz - oz
+        wrench = (fx, fy, fz, ry * fz - rz * fy, rz * fx - rx * fz, rx * fy - ry * fx)   # about the tool tip
+        self.arm.step_with_tool_wrench(wrench, self._jac_tool)
+        self._sample_ft(wrench)
 
     # --- internals ----------------------------------------------------------------------------------
 
-    def _contact(self, T_base_tool: np.ndarray, v_base_tool: np.ndarray) -> Contact:
-        Rpb = self._T_phantom_base[:3, :3]
-        p_ph = Rpb @ T_base_tool[:3, 3] + self._T_phantom_base[:3, 3]
-        v_ph = Rpb @ v_base_tool[:3]
+    def _contact(self) -> Contact:
+        """Tissue contact of the tool at its true pose and twist (from the last kinematics pass)."""
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R_phantom_base
+        tx, ty, tz = self._p_phantom_base
+        bx, by, bz = self._p_base_tool
+        vx, vy, vz, wx, wy, wz = self._twist_tool.tolist()
+        p_ph = (r00 * bx + r01 * by + r02 * bz + tx, r10 * bx + r11 * by + r12 * bz + ty,
+                r20 * bx + r21 * by + r22 * bz + tz)
+        v_ph = (r00 * vx + r01 * vy + r02 * vz, r10 * vx + r11 * vy + r12 * vz, r20 * vx + r21 * vy + r22 * vz)
         if self.tool == "indenter":
             return indenter_contact(self.phantom, p_ph, v_ph, INDENTER_TIP_RADIUS_M)
-        T_ph = self._T_phantom_base @ T_base_tool
-        return probe_contact(self.phantom, T_ph, v_ph, Rpb @ v_base_tool[3:], PROBE_APERTURE_M, PROBE_ELEVATION_M)
+        w_ph = (r00 * wx + r01 * wy + r02 * wz, r10 * wx + r11 * wy + r12 * wz, r20 * wx + r21 * wy + r22 * wz)
+        T_ph = self._T_phantom_base @ self._T_base_tool
+        return probe_contact(self.phantom, T_ph, v_ph, w_ph, PROBE_APERTURE_M, PROBE_ELEVATION_M)
 
-    def _sample_ft(self, wrench_tip_base: np.ndarray) -> None:
-        """F/T sample of the contact wrench given about the tool tip in base axes; refreshes the true
-        tool and sensor poses and the tool twist for the next step."""
+    def _sample_ft(self, wrench_tip_base: tuple[float, ...] | None) -> None:
+        """F/T sample of the contact wrench given about the tool tip in base axes (None: no contact); then
+        the one kinematics pass of the step: true tool and sensor poses, tool Jacobian and twist."""
         snap = self.arm.arm_snapshot()
-        self._kin = self.arm.model.frame_poses_and_tool_twist(snap.q, snap.dq)
-        T_t, T_s, _ = self._kin
+        T_t, jac, T_s = self.arm.model.kinematics_with_sensor(snap.q)
+        self._T_base_tool = T_t
+        self._p_base_tool = T_t[:3, 3].tolist()
+        self._jac_tool = jac
+        self._twist_tool = jac @ snap.dq
         Rs = T_s[:3, :3]
-        f = wrench_tip_base[:3]
-        m_sensor_base = wrench_tip_base[3:] + cross3(T_t[:3, 3] - T_s[:3, 3], f)
-        wrench_sensor = np.concatenate((Rs.T @ f, Rs.T @ m_sensor_base))
+        if wrench_tip_base is None:
+            wrench_sensor = _ZERO6
+        else:
+            fx, fy, fz, mx, my, mz = wrench_tip_base
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rs.tolist()
+            sx, sy, sz = T_s[:3, 3].tolist()
+            ox, oy, oz = self._p_base_tool
+            rx, ry, rz = ox - sx, oy - sy, oz - sz            # moment about the sensor origin, base axes
+            mx, my, mz = mx + ry * fz - rz * fy, my + rz * fx - rx * fz, mz + rx * fy - ry * fx
+            wrench_sensor = (r00 * fx + r10 * fy + r20 * fz, r01 * fx + r11 * fy + r21 * fz,
+                             r02 * fx + r12 * fy + r22 * fz, r00 * mx + r10 * my + r20 * mz,
+                             r01 * mx + r11 * my + r21 * mz, r02 * mx + r12 * my + r22 * mz)
         self._ft_reading = self.ft.read(snap.t_s, wrench_sensor, Rs)
 
     # --- imaging ------------------------------------------------------------------------------------
@@ -170,7 +205,7 @@ class SimCell:
             raise ValueError("B-mode needs the probe mounted (change_tool('probe'))")
         if self._bmode is None:
             self._bmode = BModeSimulator(self.phantom, seed=self.config.seed)
-        T_ph = self._T_phantom_base @ self._kin[0]
+        T_ph = self._T_phantom_base @ self._T_base_tool
         in_contact = bool(self.last_contact is not None and self.last_contact.in_contact)
         self._bmode_seq += 1
         image = self._bmode.render(T_ph, in_contact, frame_index=self._bmode_seq)

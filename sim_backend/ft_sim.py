@@ -16,20 +16,21 @@ import math
 
 import numpy as np
 
-from rus_service.control.vec3 import cross3
+from rus_service.control.vec3 import all_finite
 from sim_backend.backend import FTReading
 
 FT_SAMPLE_RATE_HZ = 7000
 GAMMA_SI_130_10_RANGE = np.array([130.0, 130.0, 400.0, 10.0, 10.0, 10.0])   # N, N, N, Nm, Nm, Nm
 DEFAULT_NOISE_STD = np.array([0.03, 0.03, 0.05, 1.5e-3, 1.5e-3, 1.0e-3])    # about the Gamma's resolution
 GRAVITY_BASE = np.array([0.0, 0.0, -9.81])                                  # m/s^2, base frame (z up)
+_GRAVITY_BASE_FLOATS = tuple(GRAVITY_BASE.tolist())
 _NOISE_BLOCK = 1024                                                         # samples of noise drawn at once
 _DEFAULT_BIAS_SPAN = np.array([2.0, 2.0, 3.0, 0.1, 0.1, 0.05])              # N, Nm: unbiased gauge offsets
 
 
 def _vector6(name: str, value, allow_negative: bool = True) -> np.ndarray:
     v = np.array(value, dtype=float)
-    if v.shape != (6,) or not np.isfinite(v).all():
+    if v.shape != (6,) or not all_finite(v.tolist()):
         raise ValueError(f"{name}: expected 6 finite numbers, got {value!r}")
     if not allow_negative and np.any(v < 0):
         raise ValueError(f"{name}: must be >= 0, got {value!r}")
@@ -73,17 +74,27 @@ class FTSim:
         self.stalled = False
         self.forced_saturation = False
         self._last: FTReading | None = None
-        self._noise = np.zeros((0, 6))
+        self._noise: list[list[float]] = []        # the current block of noise samples
         self._noise_next = 0
         self._last_t_s = -math.inf
 
     def gravity_wrench(self, R_base_sensor: np.ndarray) -> np.ndarray:
         """(6,) gravity load of the tool in the sensor frame (N, Nm about the sensor origin)."""
+        return np.array(self._gravity_floats(R_base_sensor))
+
+    def _gravity_floats(self, R_base_sensor) -> tuple[float, ...]:
+        """`gravity_wrench` as 6 plain floats: f = R^T (m g), then com x f."""
         R = np.asarray(R_base_sensor, dtype=float)
         if R.shape != (3, 3):
             raise ValueError(f"R_base_sensor: expected a 3x3 rotation, got shape {R.shape}")
-        f = R.T @ (self.tool_mass_kg * GRAVITY_BASE)
-        return np.concatenate([f, cross3(self.tool_com_sensor_m, f)])
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+        m = self.tool_mass_kg
+        gx, gy, gz = m * _GRAVITY_BASE_FLOATS[0], m * _GRAVITY_BASE_FLOATS[1], m * _GRAVITY_BASE_FLOATS[2]
+        fx = r00 * gx + r10 * gy + r20 * gz
+        fy = r01 * gx + r11 * gy + r21 * gz
+        fz = r02 * gx + r12 * gy + r22 * gz
+        cx, cy, cz = self.tool_com_sensor_m.tolist()
+        return fx, fy, fz, cy * fz - cz * fy, cz * fx - cx * fz, cx * fy - cy * fx
 
     def sequence_at(self, t_s: float) -> int:
         """ft_sequence of the device at simulated time t_s (s): 7000 counts per second, u32."""
@@ -99,18 +110,28 @@ class FTSim:
             raise ValueError(f"t_s: must be a finite time >= 0, got {t_s!r}")
         if t_s < self._last_t_s:
             raise ValueError(f"t_s: time went backwards ({t_s} < {self._last_t_s})")
-        contact = _vector6("wrench_contact_sensor", wrench_contact_sensor)
-        gravity = self.gravity_wrench(R_base_sensor)
+        contact = np.asarray(wrench_contact_sensor, dtype=float)
+        values = contact.tolist() if contact.shape == (6,) else None
+        if values is None or not all_finite(values):
+            raise ValueError(f"wrench_contact_sensor: expected 6 finite numbers, got {wrench_contact_sensor!r}")
+        gravity = self._gravity_floats(R_base_sensor)
         if self.stalled and self._last is not None:
             return self._last
         self._last_t_s = t_s
         if self._noise_next == len(self._noise):     # white noise drawn in blocks: the same stream, fewer calls
-            self._noise = self.noise_std * self._rng.standard_normal((_NOISE_BLOCK, 6))
+            self._noise = (self.noise_std * self._rng.standard_normal((_NOISE_BLOCK, 6))).tolist()
             self._noise_next = 0
-        raw = contact + gravity + self.bias + self.drift_per_s * t_s + self._noise[self._noise_next]
+        noise = self._noise[self._noise_next]
         self._noise_next += 1
-        saturated = bool((np.abs(raw) > self.ranges).any()) or self.forced_saturation
-        wrench = np.clip(raw, -self.ranges, self.ranges)
+        # raw = contact + gravity + bias + drift * t + noise, clipped at the ranges; in plain floats
+        drift = self.drift_per_s.tolist()
+        if any(drift):
+            raw = [c + g + b + d * t_s + n for c, g, b, d, n in zip(values, gravity, self.bias.tolist(), drift, noise)]
+        else:
+            raw = [c + g + b + n for c, g, b, n in zip(values, gravity, self.bias.tolist(), noise)]
+        clipped = [r if v > r else (-r if v < -r else v) for v, r in zip(raw, self.ranges.tolist())]
+        saturated = self.forced_saturation or clipped != raw     # raw is finite: clipped = beyond range
+        wrench = np.array(clipped)
         wrench.setflags(write=False)
         self._last = FTReading(ft_sequence=self.sequence_at(t_s), wrench=wrench, saturated=saturated)
         return self._last

@@ -15,8 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rus_service.control.ft_compensation import FTCompensator, ToolLoad, tool_load
-from rus_service.control.impedance import (CartesianImpedanceController, ImpedanceGains, JointState,
-                                           hold_gains)
+from rus_service.control.impedance import CartesianImpedanceController, ImpedanceGains, hold_gains
 from rus_service.control.robot_model import RobotModel
 from rus_service.control.safety import SafetyInputs, SafetyLimits, SafetySupervisor, Trip
 
@@ -100,7 +99,7 @@ class ControlCore:
     # --- the loop's side ----------------------------------------------------------------------------
 
     def cycle(self, inp: CycleInput) -> CycleOutput:
-        q = inp.q
+        q = np.asarray(inp.q, dtype=float)
         self._dq += self._alpha * ((q - self._q_prev) / self.dt_s - self._dq)
         self._q_prev = q.copy()
         T_tool, jac, T_sensor = self.model.kinematics_with_sensor(q)
@@ -108,7 +107,7 @@ class ControlCore:
         wrench_tool = self.compensator.contact_wrench_tool(inp.ft_wrench_sensor, T_sensor[:3, :3])
         inputs = SafetyInputs(
             q=q, p_base_tool=T_tool[:3, 3], v_base_tool=twist[:3],
-            contact_force_n=math.sqrt(wrench_tool[:3] @ wrench_tool[:3]), ft_age_s=inp.t_s - inp.ft_t_s,
+            contact_force_n=math.hypot(*wrench_tool[:3].tolist()), ft_age_s=inp.t_s - inp.ft_t_s,
             ft_saturated=inp.ft_saturated, ft_error=inp.ft_error, fri_quality_ok=inp.fri_quality_ok,
             target_age_s=inp.t_s - self._target_t_s, heartbeat_age_s=inp.t_s - self._heartbeat_t_s,
         )
@@ -119,7 +118,7 @@ class ControlCore:
             self.controller.set_gains(hold_gains(), blend_s=0.0)
         if self._retract_from is not None:
             self.controller.set_target(self._retract_target(inp.t_s))
-        tau = self.controller.update(JointState(inp.t_s, q, self._dq), (T_tool, jac))
+        tau = self.controller.command(q, self._dq, T_tool, jac, twist)
         out = CycleOutput(self.supervisor.guard_torque(tau), T_tool, twist, wrench_tool, new_trip)
         self.last_output = out
         return out

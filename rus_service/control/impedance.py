@@ -18,8 +18,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dposv as _dposv
 
 from rus_service.control.robot_model import N_JOINTS, RobotModel
+from rus_service.control.vec3 import all_finite
 
 # Seed-paper defaults: 1 N/m along the tool axis with a 3 N desired force, 500 N/m laterally.
 SCAN_FORCE_N = 3.0
@@ -151,16 +153,17 @@ class CartesianImpedanceController:
         self._blend_cycles = 0
         self._blend_done = 0
         self.gains = gains
+        self._gains_floats: tuple = (None,)      # (gains, stiffness, damping, wrench_ff as lists) for `command`
         self._lambda_eye6 = 1e-4 * np.eye(6)   # damping of the pseudo-inverse
         self.last_wrench_tool = np.zeros(6)   # the commanded task wrench, tool frame (for logs)
         # Per-joint null-space damping from the inertia at the posture (it varies little over a scan).
         self._nullspace_damping = nullspace_damping(model, self.q_posture, gains.nullspace_stiffness_nm_rad)
 
     def set_target(self, T_base_tool_d: np.ndarray) -> None:
-        T = np.asarray(T_base_tool_d, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        T = np.array(T_base_tool_d, dtype=float)
+        if T.shape != (4, 4) or not all_finite(T.ravel().tolist()):
             raise ValueError("T_base_tool_d must be a finite 4x4 matrix")
-        self.T_base_tool_d = T.copy()
+        self.T_base_tool_d = T
 
     def set_gains(self, gains: ImpedanceGains, blend_s: float = 0.5) -> None:
         """Move to `gains` linearly over `blend_s` seconds (0: at once)."""
@@ -185,32 +188,55 @@ class CartesianImpedanceController:
 
         `kinematics` = (T_base_tool, base-aligned tool Jacobian) at state.q when the caller has them.
         """
+        q = np.asarray(state.q, dtype=float)
+        dq = np.asarray(state.dq, dtype=float)
+        T, jac = self.model.kinematics(q) if kinematics is None else kinematics
+        return self.command(q, dq, T, jac, jac @ dq)
+
+    def command(self, q: np.ndarray, dq: np.ndarray, T_base_tool: np.ndarray, jac_tool_base: np.ndarray,
+                twist_base: np.ndarray) -> np.ndarray:
+        """`update` for a caller that has the kinematics at q: T_base_tool (4x4), the 6x7 base-aligned tool
+        Jacobian and the tool twist [v; w] = J dq (m/s, rad/s, base axes); q (rad) and dq (rad/s) as (7,)
+        float arrays. Returns the joint torque (Nm, (7,)). The 1 kHz loop's call: 3- and 6-vectors in
+        plain floats, no checks."""
         self._advance_blend()
         g = self.gains
-        q, dq = state.q, state.dq
-        T, jac = self.model.kinematics(q) if kinematics is None else kinematics
-        R = T[:3, :3]
-        Rd = self.T_base_tool_d[:3, :3]
-        e_pos = R.T @ (self.T_base_tool_d[:3, 3] - T[:3, 3])
-        n = math.sqrt(e_pos @ e_pos)
+        if g is not self._gains_floats[0]:
+            self._gains_floats = (g, g.stiffness.tolist(), g.damping.tolist(), g.wrench_ff.tolist())
+        _, (kx, ky, kz, kwx, kwy, kwz), (dx, dy, dz, dwx, dwy, dwz), (ffx, ffy, ffz, ffmx, ffmy, ffmz) = self._gains_floats
+        jac = jac_tool_base
+        (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz), _ = T_base_tool.tolist()
+        Td = self.T_base_tool_d
+        ux, uy, uz = Td[0, 3] - px, Td[1, 3] - py, Td[2, 3] - pz
+        ex, ey, ez = r00 * ux + r10 * uy + r20 * uz, r01 * ux + r11 * uy + r21 * uz, r02 * ux + r12 * uy + r22 * uz
+        n = math.sqrt(ex * ex + ey * ey + ez * ez)
         if n > g.max_position_error_m:
-            e_pos *= g.max_position_error_m / n
-        e_rot = pin.log3(R.T @ Rd)
-        n = math.sqrt(e_rot @ e_rot)
+            s = g.max_position_error_m / n
+            ex, ey, ez = ex * s, ey * s, ez * s
+        erx, ery, erz = pin.log3(T_base_tool[:3, :3].T @ Td[:3, :3]).tolist()
+        n = math.sqrt(erx * erx + ery * ery + erz * erz)
         if n > g.max_rotation_error_rad:
-            e_rot *= g.max_rotation_error_rad / n
-        twist_base = jac @ dq
-        v_tool = R.T @ twist_base[:3]
-        w_tool = R.T @ twist_base[3:]
-        k, d = g.stiffness, g.damping
-        f_tool = k[:3] * e_pos - d[:3] * v_tool + g.wrench_ff[:3]
-        m_tool = k[3:] * e_rot - d[3:] * w_tool + g.wrench_ff[3:]
-        self.last_wrench_tool[:3] = f_tool
-        self.last_wrench_tool[3:] = m_tool
-        wrench_base = np.concatenate((R @ f_tool, R @ m_tool))
-        tau = jac.T @ wrench_base
-        # Null-space posture: N^T = I - J^T (J J^T + lambda I)^-1 J.
+            s = g.max_rotation_error_rad / n
+            erx, ery, erz = erx * s, ery * s, erz * s
+        vx, vy, vz, wx, wy, wz = twist_base.tolist()          # into tool axes: R^T v, R^T w
+        vx, vy, vz = r00 * vx + r10 * vy + r20 * vz, r01 * vx + r11 * vy + r21 * vz, r02 * vx + r12 * vy + r22 * vz
+        wx, wy, wz = r00 * wx + r10 * wy + r20 * wz, r01 * wx + r11 * wy + r21 * wz, r02 * wx + r12 * wy + r22 * wz
+        fx, fy, fz = kx * ex - dx * vx + ffx, ky * ey - dy * vy + ffy, kz * ez - dz * vz + ffz
+        mx, my, mz = kwx * erx - dwx * wx + ffmx, kwy * ery - dwy * wy + ffmy, kwz * erz - dwz * wz + ffmz
+        self.last_wrench_tool[:] = (fx, fy, fz, mx, my, mz)
+        wrench_base = np.array((r00 * fx + r01 * fy + r02 * fz, r10 * fx + r11 * fy + r12 * fz,
+                                r20 * fx + r21 * fy + r22 * fz, r00 * mx + r01 * my + r02 * mz,
+                                r10 * mx + r11 * my + r12 * mz, r20 * mx + r21 * my + r22 * mz))
+        # Null-space posture: N^T tau_p = tau_p - J^T (J J^T + lambda I)^-1 J tau_p, where J J^T + lambda I is
+        # symmetric positive definite (a Cholesky solve); J^T applied once to the task wrench less that part.
         tau_posture = g.nullspace_stiffness_nm_rad * (self.q_posture - q) - self._nullspace_damping * dq
-        tau += tau_posture - jac.T @ np.linalg.solve(jac @ jac.T + self._lambda_eye6, jac @ tau_posture)
+        jjt = jac @ jac.T
+        jjt += self._lambda_eye6
+        _, x, info = _dposv(jjt, jac @ tau_posture, overwrite_a=1, overwrite_b=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"null-space projector: J J^T + lambda I not positive definite (info {info})")
+        wrench_base -= x
+        tau = jac.T @ wrench_base
+        tau += tau_posture
         tau += self.model.coriolis(q, dq)
         return tau

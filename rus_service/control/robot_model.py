@@ -106,14 +106,6 @@ class RobotModel:
         T_sensor = pin.updateFramePlacement(self.model, self.data, self.frame_ids["ft_sensor"]).homogeneous
         return T_tool, jac, T_sensor
 
-    def frame_poses_and_tool_twist(self, q, dq) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(T_base_tool, T_base_ft_sensor, tool twist [v; w] with base axes) from one pass with velocities."""
-        pin.forwardKinematics(self.model, self.data, q, dq)
-        T_tool = pin.updateFramePlacement(self.model, self.data, self._tool_id).homogeneous
-        T_sensor = pin.updateFramePlacement(self.model, self.data, self.frame_ids["ft_sensor"]).homogeneous
-        twist = pin.getFrameVelocity(self.model, self.data, self._tool_id, pin.LOCAL_WORLD_ALIGNED).vector
-        return T_tool, T_sensor, twist
-
     # --- dynamics ---------------------------------------------------------------------------------------
 
     def gravity(self, q) -> np.ndarray:

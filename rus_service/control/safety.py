@@ -7,10 +7,13 @@ explicit `reset()`; the supervisor refuses the reset while the tripping conditio
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
+
+from rus_service.control.vec3 import all_finite
 
 
 class TripReason(str, Enum):
@@ -87,6 +90,14 @@ class SafetySupervisor:
         self.max_force_since_trip_n = 0.0
         self._tau_prev: np.ndarray | None = None
         self.estop_requested = False
+        # the limits as plain floats for the per-cycle checks (limits and ranges are fixed at construction)
+        m = limits.joint_margin_rad
+        self._q_min_ok = (self.q_lower + m).tolist()
+        self._q_max_ok = (self.q_upper - m).tolist()
+        self._workspace_min = limits.workspace_min_m.tolist()
+        self._workspace_max = limits.workspace_max_m.tolist()
+        self._tau_max = limits.tau_max_nm
+        self._tau_min = -limits.tau_max_nm
 
     @property
     def tripped(self) -> bool:
@@ -107,14 +118,17 @@ class SafetySupervisor:
             return TripReason.FORCE_LIMIT, f"contact force {s.contact_force_n:.2f} N > {lim.max_force_n:.2f} N"
         if not s.fri_quality_ok:
             return TripReason.FRI_QUALITY, "FRI connection quality below GOOD"
-        speed = float(np.linalg.norm(s.v_base_tool))
+        vx, vy, vz = np.asarray(s.v_base_tool, dtype=float).tolist()
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if speed > lim.max_tool_speed_m_s:
             return TripReason.TOOL_SPEED, f"tool speed {speed:.3f} m/s > {lim.max_tool_speed_m_s:.3f} m/s"
-        if (s.p_base_tool < lim.workspace_min_m).any() or (s.p_base_tool > lim.workspace_max_m).any():
-            return TripReason.WORKSPACE, f"tool at {np.round(s.p_base_tool, 4).tolist()} m outside the workspace box"
-        near = (s.q < self.q_lower + lim.joint_margin_rad) | (s.q > self.q_upper - lim.joint_margin_rad)
-        if near.any():
-            return TripReason.JOINT_LIMIT, f"joint A{int(np.argmax(near)) + 1} within the range margin"
+        px, py, pz = p = np.asarray(s.p_base_tool, dtype=float).tolist()
+        (lx, ly, lz), (hx, hy, hz) = self._workspace_min, self._workspace_max
+        if px < lx or py < ly or pz < lz or px > hx or py > hy or pz > hz:
+            return TripReason.WORKSPACE, f"tool at {np.round(p, 4).tolist()} m outside the workspace box"
+        for j, (qj, lo, hi) in enumerate(zip(np.asarray(s.q, dtype=float).tolist(), self._q_min_ok, self._q_max_ok)):
+            if qj < lo or qj > hi:
+                return TripReason.JOINT_LIMIT, f"joint A{j + 1} within the range margin"
         if s.target_age_s > lim.target_timeout_s:
             return TripReason.TARGET_STALE, f"target not refreshed for {s.target_age_s:.3f} s"
         if s.heartbeat_age_s > lim.heartbeat_timeout_s:
@@ -135,13 +149,13 @@ class SafetySupervisor:
 
     def guard_torque(self, tau_nm: np.ndarray) -> np.ndarray:
         """Clamp a torque command to the iiwa limits and the per-cycle rate limit; returns what goes out."""
-        lim = self.limits
         tau = np.asarray(tau_nm, dtype=float)
-        if not np.isfinite(tau).all():      # a broken controller output never reaches the wire
+        if not all_finite(tau.tolist()):      # a broken controller output never reaches the wire
             tau = np.zeros(7) if self._tau_prev is None else self._tau_prev.copy()
-        tau = np.clip(tau, -lim.tau_max_nm, lim.tau_max_nm)
+        tau = np.minimum(np.maximum(tau, self._tau_min), self._tau_max)
         if self._tau_prev is not None:
-            tau = np.clip(tau, self._tau_prev - lim.dtau_max_nm_per_cycle, self._tau_prev + lim.dtau_max_nm_per_cycle)
+            dtau = self.limits.dtau_max_nm_per_cycle
+            tau = np.minimum(np.maximum(tau, self._tau_prev - dtau), self._tau_prev + dtau)
         self._tau_prev = tau
         return tau
 
