@@ -468,10 +468,24 @@ class ScanProcedure:
             z = (v + 0.5) * s
             p_probe = np.column_stack([x, np.zeros_like(x), z])
             pts.append(p_probe @ T_base_probe[:3, :3].T + T_base_probe[:3, 3])
-        self.result.target_points_base = np.vstack(pts) if pts else np.zeros((0, 3))
+        self.result.target_points_base = largest_clusters(np.vstack(pts)) if pts else np.zeros((0, 3))
 
     def _q(self) -> np.ndarray:
         return self.runner.runner.q()
+
+
+def largest_clusters(points: np.ndarray, voxel_m: float = 0.5e-3, eps_m: float = 2e-3,
+                     min_fraction: float = 0.02) -> np.ndarray:
+    """The reconstructed surface without stray detections: points on a voxel lattice, DBSCAN, and only
+    the clusters holding at least `min_fraction` of the voxels (a false segmentation in a frame or two
+    is a small island far from the target)."""
+    from sklearn.cluster import DBSCAN
+
+    voxels = np.unique(np.round(points / voxel_m).astype(np.int64), axis=0) * voxel_m
+    labels = DBSCAN(eps=eps_m, min_samples=5).fit_predict(voxels)
+    sizes = np.bincount(labels[labels >= 0]) if (labels >= 0).any() else np.zeros(0, dtype=int)
+    keep = np.flatnonzero(sizes >= min_fraction * len(voxels))
+    return voxels[np.isin(labels, keep)]
 
 
 def _eroded(mask: np.ndarray) -> np.ndarray:
