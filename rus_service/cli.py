@@ -6,6 +6,9 @@ import json
 import sys
 from pathlib import Path
 
+from rus_service.cli_client import register as register_client
+from rus_service.cli_perception import register_perception
+
 
 def _print_json(doc: dict) -> None:
     print(json.dumps(doc, indent=2))
@@ -77,9 +80,21 @@ def cmd_record(args) -> int:
 # --- registration --------------------------------------------------------------------------------------
 
 def cmd_eval_registration(args) -> int:
-    from rus_service.planning.registration_eval import eval_registration
+    if args.mode == "ideal":
+        from rus_service.planning.registration_eval import eval_registration
 
-    _print_json(eval_registration(args.phantom, trials=args.trials, seed=args.seed))
+        _print_json({"mode": "ideal", **eval_registration(args.phantom, trials=args.trials, seed=args.seed)})
+    else:
+        from sim_backend.session_eval import eval_registration_cell
+
+        _print_json(eval_registration_cell(args.phantom, trials=args.trials, seed=args.seed, workers=args.workers))
+    return 0
+
+
+def cmd_eval_session(args) -> int:
+    from sim_backend.session_eval import eval_sessions
+
+    _print_json(eval_sessions(trials=args.trials, seed=args.seed, phantom=args.phantom, workers=args.workers))
     return 0
 
 
@@ -93,10 +108,21 @@ def cmd_bench_registration(args) -> int:
 def register_planning(groups: dict) -> None:
     p = groups["eval"].add_parser("registration", help="tactile registration on simulated phantoms at random poses")
     p.add_argument("--json", action="store_true", help="print JSON (the only format)")
-    p.add_argument("--phantom", default="A", help="preset or phantom spec TOML file")
-    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--phantom", default="C", help="preset or phantom spec TOML file")
+    p.add_argument("--trials", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mode", choices=("cell", "ideal"), default="cell",
+                   help="cell: full tactile scans on the simulated cell with the shipped classifier; "
+                        "ideal: sweeps sampled from the ground truth (fast, isolates registration)")
+    p.add_argument("--workers", type=int, default=2, help="trials in parallel processes")
     p.set_defaults(func=cmd_eval_registration)
+    p = groups["eval"].add_parser("session", help="whole simulated sessions, metrics aggregated (paper beside)")
+    p.add_argument("--json", action="store_true", help="print JSON (the only format)")
+    p.add_argument("--trials", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--phantom", default="C", help="preset or spec with a target (C)")
+    p.add_argument("--workers", type=int, default=2)
+    p.set_defaults(func=cmd_eval_session)
     p = groups["bench"].add_parser("registration", help="the project's CPD against rustcpd on the same point sets")
     p.add_argument("--json", action="store_true", help="print JSON (the only format)")
     p.add_argument("--seed", type=int, default=0)
@@ -129,6 +155,12 @@ def cmd_daemon(args) -> int:
     return run_daemon(config, out, sim=args.sim)
 
 
+def cmd_demo(args) -> int:
+    from rus_service.demo import run_demo
+
+    return run_demo(Path(args.out), seed=args.seed)
+
+
 GROUPS = {
     "sim": "the simulated robot cell",
     "bench": "speed benchmarks (JSON)",
@@ -149,6 +181,12 @@ def build_parser() -> argparse.ArgumentParser:
     register_bench(groups)
     register_log(groups)
     register_planning(groups)
+    p = sub.add_parser("demo", help="the main job: a whole simulated scan session through the daemon and the client")
+    p.add_argument("--out", required=True, help="output folder: report, figures, MCAP log")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo)
+    register_client(sub)
+    register_perception(groups)
     p = sub.add_parser("daemon", help="the long-running service (Zenoh RPC, state, logs, scan sessions)")
     p.add_argument("--config", help="daemon TOML config (robot PC)")
     p.add_argument("--sim", action="store_true", help="run against the simulated cell")

@@ -371,11 +371,13 @@ class Daemon:
                                            classifier=load_shipped_classifier())
             result = self.procedure.run()
             metrics = session_metrics(cell, self.template, result)
-            from rus_service.report import write_session_report
+            from rus_service.report import truth_from_phantom, write_session_report
 
+            final = "ABORTED" if self.sm.history[-1].previous == ScanState.ABORTING else self.sm.state.value
             meta = {"robot": self.robot, "seed": seed, "phantom": self.config.sim.phantom, "random_pose": random_pose,
-                    "final_state": self.sm.state.value, "fault_reason": self.sm.fault_reason}
-            self.report = write_session_report(session_dir, result, self.template, metrics=metrics, meta=meta)
+                    "final_state": final, "reason": self.sm.history[-1].reason}
+            self.report = write_session_report(session_dir, result, self.template, metrics=metrics, meta=meta,
+                                               truth=truth_from_phantom(cell.phantom, self.template, result))
             self.report_dir = str(session_dir)
             ok = self.sm.state == ScanState.DONE
             self._progress.finish(self.sm.state.value, ok, time.monotonic(), message=self.sm.fault_reason or "")

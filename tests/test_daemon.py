@@ -1,0 +1,177 @@
+"""The daemon end to end: a real `rus daemon --sim` process, the operator client over Zenoh on loopback,
+the MCAP recorder, the report; and its RPC handlers under malformed input."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from bus_testnet import free_port
+from rus_service.operator_client import (SessionFailed, client_bus_config, connect, disconnect, run_session,
+                                         session_start_params)
+from rus_service.recording.logtools import log_info, log_recover
+from recording_samples import node_counts
+
+
+def start_daemon(out: Path, port: int) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rus_service.cli", "daemon", "--sim", "--phantom", "C", "--out",
+                             str(out), "--listen", f"tcp/127.0.0.1:{port}"],
+                            stdout=open(out.parent / f"daemon_{port}.log", "w"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+
+
+def join(port: int, daemon: subprocess.Popen, timeout_s: float = 90.0):
+    from rus_service.operator_client import DaemonUnreachable
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        assert daemon.poll() is None, "the daemon exited"
+        try:
+            return connect(client_bus_config("iiwa", [f"tcp/127.0.0.1:{port}"]), timeout_s=5.0)
+        except DaemonUnreachable:
+            assert time.monotonic() < deadline
+            time.sleep(0.5)
+
+
+def wait_state(client, states, timeout_s=600.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        status = client.call("status")
+        if status["state"] in states:
+            return status
+        time.sleep(0.5)
+    raise TimeoutError(f"never reached {states}")
+
+
+@pytest.mark.timeout(1200)
+def test_whole_session_fault_and_recovery_through_the_daemon(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    port = free_port()
+    daemon = start_daemon(out, port)
+    try:
+        client = join(port, daemon)
+        # 1. A whole session from the client: DONE, with the report's metrics inside the planning targets.
+        events = []
+        report = run_session(client, session_start_params("rgbd", seed=3, random_pose=True), confirm_tool=True,
+                             on_event=lambda kind, msg: events.append(kind))
+        m = report["metrics"]
+        assert m["registration_translation_mm"] <= 1.0 and m["registration_rotation_deg"] <= 0.3
+        assert m["path_hausdorff_mm"] <= 1.5
+        assert "state" in events and "progress" in events
+        status = client.call("status")
+        assert status["state"] == "DONE" and Path(status["report_dir"], "report.html").exists()
+
+        # 2. A second session, e-stopped during US_SCAN: FAULT with the reason, and the probe lifted off.
+        client.call("session.start", session_start_params("rgbd", seed=4, random_pose=True))
+        wait_state(client, ("US_SCAN",))
+        client.estop("test e-stop during US_SCAN")
+        status = wait_state(client, ("FAULT",), timeout_s=60.0)
+        assert status["fault_reason"].startswith("estop")
+        with pytest.raises(Exception):
+            client.call("session.start", session_start_params("rgbd"))
+        client.call("estop.reset")
+        assert client.call("status")["state"] == "IDLE"
+        disconnect(client)
+    finally:
+        daemon.send_signal(signal.SIGTERM)
+        assert daemon.wait(timeout=120) == 0
+    # The recorder closed its files on SIGTERM: an independent reader agrees with ours.
+    files = sorted((out / "log").glob("*.mcap"))
+    assert files
+    for f in files:
+        info = log_info(f)
+        assert info["summary_present"] and info["message_count"] > 0
+        node = node_counts(f)
+        assert "error" not in node, node
+        assert node["counts"] == {c["topic"]: c["count"] for c in info["channels"]}
+
+
+@pytest.mark.timeout(600)
+def test_sigkill_mid_session_leaves_a_recoverable_log(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    port = free_port()
+    daemon = start_daemon(out, port)
+    try:
+        client = join(port, daemon)
+        client.call("session.start", session_start_params("rgbd", seed=5, random_pose=True))
+        wait_state(client, ("TACTILE_SWEEP",), timeout_s=120.0)
+        time.sleep(8.0)
+        disconnect(client)
+    finally:
+        os.killpg(daemon.pid, signal.SIGKILL)       # the daemon and its recorder, as a crash would
+        daemon.wait(timeout=30)
+    files = sorted((out / "log").glob("*.mcap"))
+    assert files
+    recovered = log_recover(files[-1], tmp_path / "recovered.mcap")
+    assert recovered["messages_kept"] > 100
+    info = log_info(tmp_path / "recovered.mcap")
+    assert info["summary_present"] and info["index_present"]
+    assert "rus/@v1/iiwa/state/joints" in {c["topic"] for c in info["channels"]}
+
+
+# --- RPC handlers of the real daemon under malformed input (no session is started) ----------------------
+
+@pytest.fixture(scope="module")
+def idle_daemon(tmp_path_factory):
+    from dataclasses import replace
+
+    from rus_service.config import Config
+    from rus_service.daemon import Daemon
+
+    cfg = Config()
+    cfg = replace(cfg, bus=replace(cfg.bus, listen=(f"tcp/127.0.0.1:{free_port()}",)),
+                  recording=replace(cfg.recording, enabled=False))
+    d = Daemon(cfg, tmp_path_factory.mktemp("daemon"), sim=True)
+    yield d
+    d.rpc.close()
+    d.session.close()
+
+
+json_values = st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
+                           lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=4),
+                           max_leaves=12)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(method=st.sampled_from(["status", "session.start", "session.pause", "session.resume", "session.abort",
+                               "corners.set", "template.load", "params.get", "params.set", "estop.reset",
+                               "tool.confirm", "session.explode"]),
+       payload=st.one_of(st.binary(max_size=40), json_values.map(lambda v: json.dumps(v).encode()),
+                         st.fixed_dictionaries({"v": st.just(1), "id": st.integers(0, 9),
+                                                "params": st.dictionaries(st.sampled_from(
+                                                    ["corners_source", "corners_m", "lines", "name", "value", "tool",
+                                                     "seed", "bogus"]), json_values, max_size=3)}).map(
+                             lambda d: json.dumps(d).encode())))
+def test_malformed_or_invalid_rpc_gets_an_error_and_changes_nothing(idle_daemon, method, payload):
+    from rus_service.rpc import dispatch
+
+    d = idle_daemon
+    if method == "session.start":       # a well-formed start would really start a session: not this test's job
+        try:
+            assume(json.loads(payload).get("params", {}).get("corners_source") not in ("rgbd", "operator"))
+        except (ValueError, AttributeError, UnicodeDecodeError):
+            pass
+    before = (d.sm.state, dict(d.params), None if d.corners is None else d.corners.tolist(), d.template_name,
+              d.session_count)
+    reply = dispatch(method, payload, d._handlers(), frozenset())
+    if reply.get("ok") and method in ("corners.set", "params.set", "template.load"):
+        return          # a valid request that changes what it names is fine; the rest must not change
+    if method == "session.start":
+        assert not reply.get("ok"), "a random payload must not start a session"
+    after = (d.sm.state, dict(d.params), None if d.corners is None else d.corners.tolist(), d.template_name,
+             d.session_count)
+    if not reply.get("ok"):
+        assert reply["error"]["code"] in ("PARSE_ERROR", "BAD_VERSION", "UNKNOWN_METHOD", "INVALID_PARAMS",
+                                          "INVALID_STATE", "FORBIDDEN", "INTERNAL")
+        assert reply["error"]["message"]
+        assert after == before
