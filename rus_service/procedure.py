@@ -27,7 +27,7 @@ import numpy as np
 from rus_service.control.impedance import hold_gains, scan_gains
 from rus_service.control.motion import Approach, Dwell, LinearMove, Primitive, Sweep, Tilt
 from rus_service.control.tactile_sweep import run_tactile_sweep
-from rus_service.perception.tactile_signal import resample_sweep
+from rus_service.perception.tactile_signal import BONE, ENTRANCE, EXIT, resample_sweep
 from rus_service.perception.ultrasound import FanMotionTrigger, View, classify_frame_view
 from rus_service.planning.cpd import RegistrationRefused, register_rigid_cpd
 from rus_service.planning.intercostal import apply_transform, fan_tilt_angle
@@ -150,6 +150,20 @@ class ProcedureRunner:
             self.runner.cycle(T)
         self.checkpoint(T)
         return primitive.outcome
+
+
+def rib_extent(detection) -> np.ndarray:
+    """Samples over bone for the tactile cloud, whose rib boundaries are the first and last of them.
+
+    The paper's bone decision (p_bone > 0.9) leaves out the entrance and exit zones on both sides of
+    every edge, which would narrow each rib band by their width; the edge lies in the middle of a
+    transition zone, so a sample counts when p_bone + (p_entrance + p_exit) / 2 exceeds 1/2.
+    A detector without class probabilities gives its bone decision unchanged.
+    """
+    p = detection.proba
+    if p is None:
+        return detection.is_bone
+    return p[:, BONE] + 0.5 * (p[:, ENTRANCE] + p[:, EXIT]) > 0.5
 
 
 def untwisted_pose(model, T_base_tool: np.ndarray, q_hint: np.ndarray) -> np.ndarray:
@@ -287,7 +301,7 @@ class ScanProcedure:
         sweep = resample_sweep(a["p_base_tool"], a["axis_base_tool"], a["t_s"], a["wrench_tool"])
         detection = self.classifier.classify_depth(sweep.depth_m)
         self.result.signals.append((name, sweep.s_m, sweep.depth_m, detection.is_bone))
-        return TactileSweep(sweep.p_tip, detection.is_bone, name)
+        return TactileSweep(sweep.p_tip, rib_extent(detection), name)
 
     def tactile_sweeps(self, lines) -> None:
         model = self.runner.core.model
