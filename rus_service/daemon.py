@@ -28,7 +28,7 @@ import numpy as np
 from rus_service.bus import (Heartbeat, TopicPublisher, UsImagePublisher, declare_alive, open_session,
                              subscribe_estop)
 from rus_service.config import Config
-from rus_service.procedure import ScanProcedure, SessionOptions
+from rus_service.procedure import ScanProcedure, SessionFault, SessionOptions
 from rus_service.rpc import TUNABLE_PARAMS, InvalidState, OperationProgress, RpcServer
 from rus_service.scan_state import ScanState, ScanStateMachine, Transition
 from rus_service.template_bundle import TemplateBundle, build_template_bundle, load_template_bundle
@@ -202,6 +202,7 @@ class Daemon:
         proc = self.procedure
         if proc is not None:
             proc.runner.core.request_estop()
+        self._tool_confirmed.set()          # a session waiting for a tool change stops too
         self.event("error", "ESTOP", f"e-stop from {msg.get('source', '?')}: {msg.get('reason', '')}")
 
     # --- RPC ----------------------------------------------------------------------------------------
@@ -347,6 +348,8 @@ class Daemon:
         self.event("warning", "TOOL_CHANGE_REQUIRED", f"mount the {tool} and confirm with tool.confirm")
         self._tool_confirmed.wait()
         self.awaiting_tool = None
+        if self.procedure.runner.core.supervisor.estop_requested:
+            raise SessionFault("estop: operator e-stop during the tool change")
         confirmed = not self.procedure.abort_event.is_set() and not self._stop.is_set()
         if confirmed:
             self.tool = tool
@@ -358,7 +361,8 @@ class Daemon:
         try:
             if self.template is None:
                 self.template = build_template_bundle(self.template_name)
-            cell, runner, devices = build_sim_session(self.config.sim.phantom, seed, random_pose)
+            cell, runner, devices = build_sim_session(self.config.sim.phantom, seed, random_pose,
+                                                      realtime=not self.config.sim.lockstep)
             self.tool = "indenter"
             runner.recorders.append(self._record_cycle)
             options = SessionOptions(corners_base=corners, force_n=self.params["tactile_force_n"],

@@ -243,6 +243,7 @@ class ScanProcedure:
             self.retract()
             self.sm.aborted_done("retracted after abort")
         except SessionFault as exc:
+            self.complete_safe_stop()
             self.sm.fault(str(exc))
         except RegistrationRefused as exc:
             self.result.registration = {"refused": exc.reason}
@@ -262,6 +263,20 @@ class ScanProcedure:
         T_up = T.copy()
         T_up[:3, 3] -= 0.04 * T[:3, 2]
         run.run(LinearMove(T, T_up, v_max_m_s=0.02), max_s=10.0)
+
+    def complete_safe_stop(self) -> None:
+        """After a trip the control core retracts along the tool axis and then holds; keep the cycles
+        coming until the retract is done (a real-time process does this on its own)."""
+        run = self.runner.runner
+        sup = run.core.supervisor
+        if sup.trip is None and sup.estop_requested:
+            run.cycle(run.core.controller.T_base_tool_d)          # let the supervisor latch the e-stop
+        if sup.trip is None:
+            return
+        lim = sup.limits
+        T = run.core.controller.T_base_tool_d
+        for _ in range(int((lim.retract_distance_m / lim.retract_speed_m_s + 0.5) / 1e-3)):
+            run.cycle(T)
 
     def retract_safely(self) -> None:
         if self.runner.core.supervisor.trip is None:

@@ -9,6 +9,8 @@ reconstructed target against the phantom's target surface (the paper's "CT groun
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from rus_service.control.core import ControlCore
@@ -53,7 +55,25 @@ class SimDevices:
 
 
 class SimSessionRunner(LockstepRunner):
-    """Lock-step runner whose control core follows the simulated tool change."""
+    """Lock-step runner whose control core follows the simulated tool change.
+
+    realtime=True paces the simulation to the wall clock (one simulated second per second; the
+    daemon's `[sim] lockstep = false`); otherwise it runs as fast as the machine allows.
+    """
+
+    def __init__(self, cell, core, realtime: bool = False):
+        super().__init__(cell, core)
+        self.realtime = realtime
+        self._wall0 = time.monotonic()
+        self._sim0 = cell.arm_snapshot().t_s
+
+    def cycle(self, T_base_tool_d):
+        out = super().cycle(T_base_tool_d)
+        if self.realtime:
+            ahead = (self.t_s - self._sim0) - (time.monotonic() - self._wall0)
+            if ahead > 0.002:
+                time.sleep(ahead)
+        return out
 
     def q(self) -> np.ndarray:
         return np.array(self.cell.arm_snapshot().q)
@@ -66,14 +86,15 @@ class SimSessionRunner(LockstepRunner):
         self.bias_ft()
 
 
-def build_sim_session(phantom="C", seed: int = 0, random_phantom_pose: bool = True, delay_cycles: int = 1):
+def build_sim_session(phantom="C", seed: int = 0, random_phantom_pose: bool = True, delay_cycles: int = 1,
+                      realtime: bool = False):
     """The cell (phantom at a seeded random pose), the lock-step runner with a biased F/T, the devices."""
     spec = load_phantom_spec(phantom) if not hasattr(phantom, "rib_pitch_m") else phantom
     rng = np.random.default_rng(seed)
     T_base_phantom = random_pose(spec, rng) if random_phantom_pose else None
     cell = SimCell(CellConfig(phantom=spec, seed=seed, delay_cycles=delay_cycles, T_base_phantom=T_base_phantom))
     q = np.array(cell.arm_snapshot().q)
-    runner = SimSessionRunner(cell, ControlCore(RobotModel("indenter"), q))
+    runner = SimSessionRunner(cell, ControlCore(RobotModel("indenter"), q), realtime=realtime)
     return cell, runner, SimDevices(cell)
 
 

@@ -70,12 +70,24 @@ def test_whole_session_fault_and_recovery_through_the_daemon(tmp_path):
         status = client.call("status")
         assert status["state"] == "DONE" and Path(status["report_dir"], "report.html").exists()
 
-        # 2. A second session, e-stopped during US_SCAN: FAULT with the reason, and the probe lifted off.
+        # 2. A second session, e-stopped while the probe scans: FAULT with the reason, the probe lifted off.
+        wrenches = []
+        client.subscribe("wrench", lambda msg: wrenches.append(msg["wrench_tool"][2]))
         client.call("session.start", session_start_params("rgbd", seed=4, random_pose=True))
-        wait_state(client, ("US_SCAN",))
+        deadline = time.monotonic() + 600
+        while client.call("status")["awaiting_tool"] != "probe":
+            assert time.monotonic() < deadline
+            time.sleep(0.5)
+        client.call("tool.confirm", {"tool": "probe"})
+        while not (wrenches and wrenches[-1] > 2.0):          # the probe presses at ~3 N
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
         client.estop("test e-stop during US_SCAN")
         status = wait_state(client, ("FAULT",), timeout_s=60.0)
-        assert status["fault_reason"].startswith("estop")
+        assert status["fault_reason"].startswith("estop") and status["safety"]["reason"] == "estop"
+        n = len(wrenches)
+        time.sleep(1.0)
+        assert wrenches[-1] < 0.5 and len(wrenches) >= n, "after the trip the probe must not press"
         with pytest.raises(Exception):
             client.call("session.start", session_start_params("rgbd"))
         client.call("estop.reset")

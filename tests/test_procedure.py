@@ -62,3 +62,29 @@ def test_pause_holds_then_the_line_continues_from_where_it_stopped(template):
     assert states[-2:] == [ScanState.ABORTING, ScanState.IDLE]
     assert not cell.last_contact.in_contact, "abort must end with the tool off the surface"
     assert proc.result.rib_sweeps == []                              # line 1 never completed
+
+
+def test_realtime_mode_never_runs_ahead_of_the_wall_clock():
+    """`[sim] lockstep = false`: one simulated second takes at least one second (a lower bound only)."""
+    import time
+
+    cell, runner, _ = build_sim_session("A", seed=0, random_phantom_pose=False, realtime=True)
+    t0, s0 = time.monotonic(), runner.t_s
+    runner.hold(0.3)
+    assert time.monotonic() - t0 >= (runner.t_s - s0) - 0.003
+
+
+def test_a_trip_mid_sweep_ends_in_fault_with_the_tool_lifted(template):
+    cell, runner, sm, proc = start_procedure(template, lambda *a: None)
+    count = {"n": 0}
+
+    def trip_in_contact(snap, out):
+        if sm.state == ScanState.TACTILE_SWEEP and len(runner.recorders) > 1:
+            count["n"] += 1
+            if count["n"] == 1500:                       # 1.5 s into the constant-force part
+                runner.core.request_estop()
+
+    runner.recorders.append(trip_in_contact)
+    proc.run()
+    assert sm.state == ScanState.FAULT and sm.fault_reason.startswith("estop")
+    assert not cell.last_contact.in_contact, "a fault never leaves the tool pressing"
