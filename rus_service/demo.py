@@ -24,7 +24,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _connect_when_up(cfg, daemon: subprocess.Popen, timeout_s: float):
+def connect_when_up(cfg, daemon: subprocess.Popen, timeout_s: float):
     """Join the daemon's bus once it listens (it needs a few seconds to start)."""
     from rus_service.operator_client import DaemonUnreachable, connect
 
@@ -58,7 +58,7 @@ def run_demo(out_dir: Path, seed: int = 0, robot: str = "iiwa", connect_timeout_
     code = 1
     try:
         console.print(f"[bold]rus demo[/bold]: daemon (simulation, phantom C) on {endpoint}, pid {daemon.pid}")
-        client = _connect_when_up(client_bus_config(robot, [endpoint]), daemon, connect_timeout_s)
+        client = connect_when_up(client_bus_config(robot, [endpoint]), daemon, connect_timeout_s)
         try:
             params = session_start_params("rgbd", seed=seed, random_pose=True)
             with progress_display(console) as display:

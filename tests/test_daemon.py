@@ -15,8 +15,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from bus_testnet import free_port
-from rus_service.operator_client import (SessionFailed, client_bus_config, connect, disconnect, run_session,
-                                         session_start_params)
+from rus_service.demo import connect_when_up
+from rus_service.operator_client import client_bus_config, disconnect, run_session, session_start_params
 from rus_service.recording.logtools import log_info, log_recover
 from recording_samples import node_counts
 
@@ -28,17 +28,8 @@ def start_daemon(out: Path, port: int) -> subprocess.Popen:
                             start_new_session=True)
 
 
-def join(port: int, daemon: subprocess.Popen, timeout_s: float = 90.0):
-    from rus_service.operator_client import DaemonUnreachable
-
-    deadline = time.monotonic() + timeout_s
-    while True:
-        assert daemon.poll() is None, "the daemon exited"
-        try:
-            return connect(client_bus_config("iiwa", [f"tcp/127.0.0.1:{port}"]), timeout_s=5.0)
-        except DaemonUnreachable:
-            assert time.monotonic() < deadline
-            time.sleep(0.5)
+def join(port: int, daemon: subprocess.Popen):
+    return connect_when_up(client_bus_config("iiwa", [f"tcp/127.0.0.1:{port}"]), daemon, timeout_s=90.0)
 
 
 def wait_state(client, states, timeout_s=600.0) -> dict:
