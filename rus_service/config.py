@@ -86,6 +86,8 @@ class RecordingSection:
     flush_period_s: float = 0.5
     max_mb: float = 512.0
     max_minutes: float = 60.0
+    user: str = ""                          # the recorder's own Zenoh login (deploy/zenoh role `recorder`)
+    password: str = ""
 
 
 @dataclass(frozen=True)

@@ -102,7 +102,8 @@ class Daemon:
         endpoints = [e for e in self.config.bus.listen] or list(self.config.bus.connect)
         self.recorder = start_recorder_process(
             self.robot, endpoints, self.out_dir / "log", flush_period_s=rec.flush_period_s,
-            rotation=RotationPolicy(max_bytes=int(rec.max_mb * 2**20), max_duration_s=rec.max_minutes * 60.0))
+            rotation=RotationPolicy(max_bytes=int(rec.max_mb * 2**20), max_duration_s=rec.max_minutes * 60.0),
+            user=rec.user or None, password=rec.password or None)
 
     def serve_forever(self) -> None:
         """The application loop: heartbeat + systemd watchdog until SIGTERM/SIGINT or `stop()`."""

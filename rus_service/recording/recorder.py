@@ -45,9 +45,16 @@ def _check_flush_period(flush_period_s: float) -> float:
     return float(flush_period_s)
 
 
-def zenoh_config(connect: Sequence[str], listen: Sequence[str] = ()) -> zenoh.Config:
-    """A peer-mode Zenoh config with explicit endpoints and multicast scouting off."""
+def zenoh_config(connect: Sequence[str], listen: Sequence[str] = (), user: str | None = None,
+                 password: str | None = None) -> zenoh.Config:
+    """A peer-mode Zenoh config with explicit endpoints and multicast scouting off; user/password
+    authentication (the `recorder` role of deploy/zenoh) when a user is given."""
     config = zenoh.Config()
+    if user is not None:
+        if password is None:
+            raise ValueError("password: required with user")
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     config.insert_json5("mode", json.dumps("peer"))
     config.insert_json5("connect/endpoints", json.dumps(_check_endpoints(connect, "endpoints")))
     config.insert_json5("listen/endpoints", json.dumps(_check_endpoints(listen, "listen")))
@@ -58,7 +65,8 @@ def zenoh_config(connect: Sequence[str], listen: Sequence[str] = ()) -> zenoh.Co
 def run_recorder(robot: str, endpoints: Sequence[str], out_dir: str | Path, *, listen: Sequence[str] = (),
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S, rotation: RotationPolicy = RotationPolicy(),
                  chunk_size: int = DEFAULT_CHUNK_SIZE, prefix: str = "session",
-                 stop: threading.Event | None = None, on_ready: Callable[[], None] | None = None) -> dict:
+                 stop: threading.Event | None = None, on_ready: Callable[[], None] | None = None,
+                 user: str | None = None, password: str | None = None) -> dict:
     """Record every stream of `robot` into `out_dir` until SIGTERM/SIGINT (main thread) or `stop` is set.
 
     `endpoints` are the Zenoh locators to connect to, `listen` the ones to listen on. `on_ready` is
@@ -68,7 +76,7 @@ def run_recorder(robot: str, endpoints: Sequence[str], out_dir: str | Path, *, l
     """
     robot = bus_keys.check_robot_name(robot)
     flush_period_s = _check_flush_period(flush_period_s)
-    config = zenoh_config(endpoints, listen)
+    config = zenoh_config(endpoints, listen, user, password)
     writer = SessionWriter(out_dir, robot, prefix=prefix, chunk_size=chunk_size, rotation=rotation)
     stop = stop if stop is not None else threading.Event()
     samples: queue.SimpleQueue = queue.SimpleQueue()
@@ -146,12 +154,14 @@ class RecorderProcess:
 
     def __init__(self, robot: str, endpoints: Sequence[str], out_dir: str | Path, *, listen: Sequence[str] = (),
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S, rotation: RotationPolicy = RotationPolicy(),
-                 chunk_size: int = DEFAULT_CHUNK_SIZE, prefix: str = "session") -> None:
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, prefix: str = "session", user: str | None = None,
+                 password: str | None = None) -> None:
         bus_keys.check_robot_name(robot)
         _check_endpoints(endpoints, "endpoints")
         _check_endpoints(listen, "listen")
         options = {"listen": list(listen), "flush_period_s": _check_flush_period(flush_period_s),
-                   "rotation": rotation, "chunk_size": chunk_size, "prefix": prefix}
+                   "rotation": rotation, "chunk_size": chunk_size, "prefix": prefix, "user": user,
+                   "password": password}
         context = multiprocessing.get_context("spawn")
         self._ready = context.Event()
         self._reports, child_end = context.Pipe(duplex=False)
