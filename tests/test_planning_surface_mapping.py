@@ -74,7 +74,6 @@ def test_plane_fit_projection_and_affine_are_exact_on_synthetic_corners():
 
 
 def test_template_lines_are_mapped_onto_the_plane_with_the_tool_into_the_chest():
-    rng = np.random.default_rng(2)
     yaw = 0.3
     R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1.0]])
     corners = np.array([0.55, 0.0, 0.15]) + np.array([[-0.1, -0.11, 0], [0.1, -0.11, 0], [0.1, 0.11, 0], [-0.1, 0.11, 0]]) @ R.T

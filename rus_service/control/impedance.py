@@ -20,7 +20,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dposv as _dposv
 
-from rus_service.control.robot_model import N_JOINTS, RobotModel
+from rus_service.control.robot_model import RobotModel
 from rus_service.control.vec3 import all_finite
 
 # Seed-paper defaults: 1 N/m along the tool axis with a 3 N desired force, 500 N/m laterally.
