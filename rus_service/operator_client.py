@@ -223,12 +223,13 @@ class SessionWatcher:
         False aborts the session).
     on_event(kind, msg): see the module docstring; called in the caller's thread.
     lost_after_s: raise DaemonUnreachable after this long without a status reply, s.
-    report_wait_s: how long DONE may come before the status carries its report, s.
+    report_wait_s: how long DONE may come before the status carries its report, s (the daemon writes
+    the report and its figures after DONE: seconds on a loaded machine).
     Use as a context manager (the subscriptions are undeclared on exit).
     """
 
     def __init__(self, client: RpcClient, *, confirm_tool: ConfirmTool = True, on_event: OnEvent | None = None,
-                 poll_period_s: float = 0.5, lost_after_s: float = 15.0, report_wait_s: float = 10.0):
+                 poll_period_s: float = 0.5, lost_after_s: float = 15.0, report_wait_s: float = 120.0):
         for name, value in (("poll_period_s", poll_period_s), ("lost_after_s", lost_after_s),
                             ("report_wait_s", report_wait_s)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
