@@ -9,12 +9,12 @@ Status follows the Net F/T convention: saturation -> 0x80020000 (FAULT), otherwi
 from __future__ import annotations
 
 import collections
-import dataclasses
 import time
 
 import numpy as np
 
 from rus_service.hal.ft import (
+    FTSensorStatus,
     HEALTH_EVENT,
     RDT_STATUS_ERROR_SUMMARY,
     RDT_STATUS_SATURATION,
@@ -58,7 +58,7 @@ class ManualFTBackend:
         return FTReading(ft_sequence=self.ft_sequence, wrench=self._wrench.copy(), saturated=self.saturated)
 
 
-class FakeFTSensor:
+class FakeFTSensor(FTSensorStatus):
     """An `FTSensor` whose samples are the backend's readings (wrench in N / Nm, `ft_sensor` frame)."""
 
     def __init__(self, backend: FTBackend, max_events: int = 1024):
@@ -71,18 +71,6 @@ class FakeFTSensor:
         self._last_ft_sequence: int | None = None
         self._rdt_sequence = 0
         self._closed = False
-
-    @property
-    def health(self) -> FTHealth:
-        return self._health
-
-    @property
-    def counters(self) -> FTCounters:
-        return dataclasses.replace(self._counters)
-
-    @property
-    def streaming(self) -> bool:
-        return self._streaming
 
     def start(self) -> None:
         self._check_open()

@@ -12,7 +12,6 @@ meaning of the error bits depends on the controller model; control must not trus
 from __future__ import annotations
 
 import collections
-import dataclasses
 import re
 import select
 import time
@@ -21,6 +20,7 @@ import numpy as np
 import serial
 
 from rus_service.hal.ft import (
+    FTSensorStatus,
     HEALTH_EVENT,
     FTCounters,
     FTDeviceError,
@@ -47,7 +47,7 @@ def parse_ascii_record(line: str) -> tuple[int, tuple[int, int, int, int, int, i
     return values[0], tuple(values[1:])
 
 
-class ATISerialSensor:
+class ATISerialSensor(FTSensorStatus):
     """ATI F/T Controller on a serial port (implements `rus_service.hal.ft.FTSensor`).
 
     port: device path (e.g. /dev/ttyUSB0); calibration: counts per force / torque unit and unit names
@@ -92,18 +92,6 @@ class ATISerialSensor:
             raise
 
     # -- FTSensor -------------------------------------------------------------------------------
-    @property
-    def health(self) -> FTHealth:
-        return self._health
-
-    @property
-    def counters(self) -> FTCounters:
-        return dataclasses.replace(self._counters)
-
-    @property
-    def streaming(self) -> bool:
-        return self._streaming
-
     def start(self) -> None:
         """`QS`: stream records until stop(). Returns once the controller has echoed the command."""
         if self._streaming:

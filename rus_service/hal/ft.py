@@ -9,6 +9,8 @@ All wrenches are SI (Fx, Fy, Fz in N; Tx, Ty, Tz in Nm) in the `ft_sensor` frame
 """
 from __future__ import annotations
 
+import dataclasses
+
 import enum
 from dataclasses import dataclass
 from typing import Protocol
@@ -139,6 +141,26 @@ class FTCounters:
     stalled_records: int = 0
     start_commands: int = 0
     start_retries: int = 0
+
+
+class FTSensorStatus:
+    """The read-only status every F/T driver keeps the same way: `_health`, `_counters`, `_streaming`."""
+
+    _health: FTHealth
+    _counters: FTCounters
+    _streaming: bool
+
+    @property
+    def health(self) -> FTHealth:
+        return self._health
+
+    @property
+    def counters(self) -> FTCounters:
+        return dataclasses.replace(self._counters)
+
+    @property
+    def streaming(self) -> bool:
+        return self._streaming
 
 
 class FTSensor(Protocol):

@@ -12,7 +12,6 @@ record. Wrenches come out in the `ft_sensor` frame in N and Nm.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import select
 import socket
 import struct
@@ -26,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rus_service.hal.ft import (
+    FTSensorStatus,
     HEALTH_EVENT,
     FTCounters,
     FTDeviceError,
@@ -261,7 +261,7 @@ def _signed32(x: int) -> int:
     return x - (1 << 32) if x & 0x80000000 else x
 
 
-class NetFTSensor:
+class NetFTSensor(FTSensorStatus):
     """ATI Net F/T over UDP RDT (implements `rus_service.hal.ft.FTSensor`).
 
     host: the box's address; rdt_port (49152) / http_port (80): its ports.
@@ -333,18 +333,6 @@ class NetFTSensor:
         self._has_new = False
 
     # -- FTSensor -------------------------------------------------------------------------------
-    @property
-    def health(self) -> FTHealth:
-        return self._health
-
-    @property
-    def counters(self) -> FTCounters:
-        return dataclasses.replace(self._counters)
-
-    @property
-    def streaming(self) -> bool:
-        return self._streaming
-
     def start(self, sample_count: int = 0) -> None:
         """Send the start command (real-time or buffered) until data flows.
 
