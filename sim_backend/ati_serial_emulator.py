@@ -122,11 +122,12 @@ class ATISerialEmulator:
 
     def _handle_command(self, line: str) -> None:
         self.commands_received.append(line)
-        self._write(line.encode("ascii", "replace") + b"\r\n")
         command = line.upper()
-        if command == "QS":
+        if command == "QS":                  # streaming before the echo: the host may look right after it
             self._streaming = True
             self._next_due_s = time.monotonic()
+        self._write(line.encode("ascii", "replace") + b"\r\n")
+        if command == "QS":
             if not self.realtime:
                 self._write(self._record_line())
             return
