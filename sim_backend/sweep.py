@@ -6,7 +6,7 @@ controller, safety supervisor, torque guard). Output folder:
 
 | file | content |
 |---|---|
-| `sweep.npz` | per control cycle of the constant-force part: `t_s` (s), `p_base_tool_m` (N,3), `axis_base_tool` (N,3, unit tool z), `wrench_tool` (N,6: N, Nm; the compensated wrench the tool applies, tool frame), `q_rad` (N,7), `tau_nm` (N,7 commanded), `p_phantom_tool_m` (N,3), `depth_m` (N: true indentation, surface minus tip), `force_true_n` (N: true contact force along the tool axis; friction is across it), `is_bone` (N: ground truth below the tip), `bone_id` (N: -1 gap, 0.. rib, n_ribs sternum) |
+| `sweep.npz` | per control cycle of the constant-force part: `t_s` (s), `p_base_tool_m` (N,3), `axis_base_tool` (N,3, unit tool z), `wrench_tool` (N,6: N, Nm; the compensated wrench the tool applies, tool frame), `q_rad` (N,7), `tau_nm` (N,7 commanded), `p_phantom_tool_m` (N,3), `depth_m` (N: true indentation, surface minus tip), `force_true_n` (N: true contact force along the tool axis; friction is across it), `ft_raw_sensor` (N,6: the raw F/T reading, sensor frame, N and Nm, with the tool's weight and bias), `ft_sequence` (N: the F/T device counter, 7000 per s), `is_bone` (N: ground truth below the tip), `bone_id` (N: -1 gap, 0.. rib, n_ribs sternum) |
 | `sweep.json` | phantom name, seed, T_base_phantom, line start/end (phantom frame, mm), speed, force, and the summary printed |
 | `sweep.png` | indentation depth along the line with the true bone regions shaded, and the contact force |
 """
@@ -43,13 +43,16 @@ def run_sim_sweep(phantom="A", seed: int = 0, x_m: float = 0.045, y_start_m: flo
     core = ControlCore(RobotModel("indenter"), q)
     runner = LockstepRunner(cell, core)
     runner.bias_ft()                                   # free space: the software bias
-    truth_t, truth_f = [], []
+    truth_t, truth_f, ft_raw, ft_seq = [], [], [], []
 
     R_base_phantom = cell.phantom.T_base_phantom[:3, :3]
 
     def keep_true_force(snap, out):     # ground truth: the tissue's push against the tool, along the tool axis
         truth_t.append(snap.t_s)
         truth_f.append(-float((R_base_phantom @ cell.last_contact.force_n) @ out.T_base_tool[:3, 2]))
+        reading = cell.ft_reading()            # the raw F/T sample the controller saw this cycle
+        ft_raw.append(np.array(reading.wrench))
+        ft_seq.append(reading.ft_sequence)
 
     runner.recorders.append(keep_true_force)
     direction_base = cell.phantom.T_base_phantom[:3, :3] @ (end - start)
@@ -65,6 +68,9 @@ def run_sim_sweep(phantom="A", seed: int = 0, x_m: float = 0.045, y_start_m: flo
         arrays["is_bone"] = cell.phantom.is_bone(p[:, 0], p[:, 1])
         arrays["bone_id"] = cell.phantom.bone_id(p[:, 0], p[:, 1])
         arrays["force_true_n"] = np.interp(a["t_s"], truth_t, truth_f)
+        rows = np.searchsorted(np.asarray(truth_t), a["t_s"])
+        arrays["ft_raw_sensor"] = np.asarray(ft_raw)[rows]
+        arrays["ft_sequence"] = np.asarray(ft_seq, dtype=np.uint32)[rows]
     return cell, record, arrays
 
 

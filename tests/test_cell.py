@@ -108,8 +108,10 @@ def test_rus_sim_sweep_writes_the_documented_files(tmp_path, capsys):
     assert summary["outcome"] == "done"
     data = np.load(out / "sweep.npz")
     for key in ("t_s", "p_base_tool_m", "axis_base_tool", "wrench_tool", "q_rad", "tau_nm", "p_phantom_tool_m",
-                "depth_m", "is_bone", "bone_id"):
+                "depth_m", "is_bone", "bone_id", "force_true_n", "ft_raw_sensor", "ft_sequence"):
         assert key in data and len(data[key]) == summary["samples"]
+    seq = data["ft_sequence"].astype(np.int64)
+    assert np.all(np.diff(seq) == 7)                   # one 1 kHz cycle = 7 samples of the 7 kHz device
     meta = json.loads((out / "sweep.json").read_text())
     assert meta["phantom"] == "B" and np.array(meta["T_base_phantom"]).shape == (4, 4)
     assert (out / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

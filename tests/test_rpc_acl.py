@@ -237,8 +237,8 @@ def test_remote_operator_over_tls(tls_files, tmp_path):
 
 
 def test_the_recorder_logs_in_and_records_from_the_deployed_daemon(cell_daemon, tmp_path):
-    """The MCAP recorder joins the authenticated daemon as the `recorder` role and receives its streams;
-    without credentials its peer session gets no link and records nothing."""
+    """The MCAP recorder joins the authenticated daemon as the `recorder` role and receives its streams
+    (an unauthenticated session reaching nothing is tested above)."""
     from rus_service.recording.logtools import log_info
     from rus_service.recording.recorder import RecorderProcess
 
@@ -254,8 +254,3 @@ def test_the_recorder_logs_in_and_records_from_the_deployed_daemon(cell_daemon, 
     assert report["received"].get("events", 0) == 20
     info = log_info(report["files"][0])
     assert {c["topic"]: c["count"] for c in info["channels"]}[bus_keys.topic_key(ROBOT, "events")] == 20
-    anonymous = RecorderProcess(ROBOT, [cell_daemon["endpoint"]], tmp_path / "log2").start()
-    for k in range(20):
-        pub.publish({"t_s": float(k), "level": "info", "code": "TEST", "message": f"event {k}"})
-    time.sleep(1.5)
-    assert anonymous.stop()["received"].get("events", 0) == 0
