@@ -84,6 +84,7 @@ class Daemon:
                                          "events")}
         self.us_pub = UsImagePublisher(self.session, self.robot, max_rate_hz=config.publish.image_rate_hz)
         self.progress_pub = TopicPublisher(self.session, self.robot, "scan_progress")
+        self._progress: OperationProgress | None = None     # the running session's operation
         self.heartbeat = Heartbeat(self.session, self.robot)
         self.alive = declare_alive(self.session, self.robot)
         self.estop_sub = subscribe_estop(self.session, self.robot, self._on_estop)
@@ -151,23 +152,23 @@ class Daemon:
     def _on_data(self, topic: str, payload: dict) -> None:
         t_s = time.monotonic()
         if topic == "us_image":
+            s = self.config.grabber.pixel_spacing_mm * 1e-3
             T = np.asarray(payload["T_base_image"], dtype=float)
-            s = 0.067e-3
             self.us_pub.publish(payload["image"], t_s=float(payload["t_s"]), seq=int(payload["seq"]),
                                 pixel_spacing_m=[s, s], T_base_image=_image_frame(T, payload["image"].shape, s))
             return
-        msg = {"t_s": t_s}
-        for key, value in payload.items():
-            msg[key] = np.asarray(value).tolist() if isinstance(value, np.ndarray) else value
         if topic == "path_mapped":
             w = np.asarray(payload["waypoints_m"])
-            msg = {"t_s": t_s, "waypoints_m": w.tolist(), "normals": [(-np.asarray(payload["normal_base"])).tolist()] * len(w)}
-        if topic == "path_planned":
-            lines = payload["lines_base_m"]
-            msg = {"t_s": t_s, "waypoints_m": [p for line in lines for p in line], "frame": "base",
+            msg = {"t_s": t_s, "waypoints_m": w.tolist(),
+                   "normals": [(-np.asarray(payload["normal_base"])).tolist()] * len(w)}
+        elif topic == "path_planned":
+            msg = {"t_s": t_s, "waypoints_m": [p for line in payload["lines_base_m"] for p in line], "frame": "base",
                    "corners_base_m": payload["corners_base_m"]}
-        if topic == "tactile_cloud":
-            msg["labels"] = ["rib" if i >= 0 else "gap" for i in payload["labels"]]
+        else:
+            msg = {"t_s": t_s, **{k: np.asarray(v).tolist() if isinstance(v, np.ndarray) else v
+                                  for k, v in payload.items()}}
+            if topic == "tactile_cloud":
+                msg["labels"] = ["rib" if i >= 0 else "gap" for i in payload["labels"]]
         self.pubs[topic].publish(msg)
 
     def _record_cycle(self, snap, out) -> None:
@@ -393,8 +394,6 @@ class Daemon:
             self.event("error", "SESSION_ERROR", repr(exc))
             if self._progress is not None:
                 self._progress.finish(self.sm.state.value, False, time.monotonic(), message=repr(exc))
-
-    _progress = None
 
 
 def _image_frame(T_base_probe: np.ndarray, shape, spacing_m: float) -> list:

@@ -121,18 +121,20 @@ class ProcedureRunner:
     def bias_ft(self, duration_s: float = 0.2) -> None:
         self.runner.bias_ft(duration_s)
 
-    def checkpoint(self, T_hold: np.ndarray) -> None:
+    def _raise_on_trip(self) -> None:
         trip = self.core.supervisor.trip
         if trip is not None:
             raise SessionFault(f"{trip.reason.value}: {trip.detail}")
+
+    def checkpoint(self, T_hold: np.ndarray) -> None:
+        self._raise_on_trip()
         if self.abort.is_set():
             raise SessionAborted("operator abort")
         while self.sm.state == ScanState.PAUSED:       # hold still; the primitive is frozen
             if self.abort.is_set():
                 raise SessionAborted("operator abort while paused")
             self.runner.cycle(T_hold)
-            if self.core.supervisor.trip is not None:
-                raise SessionFault(f"{self.core.supervisor.trip.reason.value}: {self.core.supervisor.trip.detail}")
+            self._raise_on_trip()
             self.resume.wait(0.0)
 
     def cycle(self, T: np.ndarray):
