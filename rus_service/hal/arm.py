@@ -11,6 +11,7 @@ own clock (FRI monitorData.timestamp, Unix time of the robot state, ns). Joint a
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol, Union
 
@@ -60,15 +61,29 @@ class ArmSample:
     send_period_s: float
 
 
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _joint_vector(value, field: str, size: int) -> np.ndarray | None:
+    """A float64 copy of `value` with shape (size,), every value finite; ValueError naming `field`.
+
+    This runs in every control cycle, so a float64 array of the right shape (what controllers
+    compute) takes a short path: a copy and one Python sum of its values, which is finite exactly
+    when every value is, unless finite values overflow the sum; only then is each value checked.
+    """
     if value is None:
         return None
-    try:
-        array = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{field} must be {size} numbers") from None
-    if array.shape != (size,):
-        raise ValueError(f"{field} must have exactly {size} values, got shape {array.shape}")
+    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (size,):
+        array = value.copy()
+        if math.isfinite(sum(array.tolist())):
+            return array
+    else:
+        try:
+            array = np.array(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{field} must be {size} numbers") from None
+        if array.shape != (size,):
+            raise ValueError(f"{field} must have exactly {size} values, got shape {array.shape}")
     if not np.isfinite(array).all():
         raise ValueError(f"{field} must be finite, got {array.tolist()}")
     return array

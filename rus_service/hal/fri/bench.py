@@ -3,7 +3,8 @@
 The emulator (robot side, `sim_backend.fri_emulator.FriEmulator` over an
 `IntegratorArmBackend`) runs in its own process so that the GIL does not distort the
 client's numbers; the client runs in this process, in TORQUE mode, commanding a joint PD hold
-computed from each sample.
+computed from each sample, and waits for each message either spinning on its socket
+(`wait="busy"`, the default: FriClient(busy_poll=True)) or sleeping in poll() (`wait="sleep"`).
 """
 from __future__ import annotations
 
@@ -72,23 +73,32 @@ class _PdHold:
         self.q_previous = None
 
     def __call__(self, sample: ArmSample) -> ArmCommand:
+        """tau [Nm] = K (q_hold - q) - D (q - q_previous) / send_period, joint space; q in rad."""
         q = sample.q_rad
         if self.q_hold is None:
             self.q_hold = q.copy()
             self.q_previous = q
-        dq = (q - self.q_previous) / sample.send_period_s
+        damping_per_step = _HOLD_DAMPING_NMS_PER_RAD / sample.send_period_s
+        tau = _HOLD_STIFFNESS_NM_PER_RAD * (self.q_hold - q) - damping_per_step * (q - self.q_previous)
         self.q_previous = q
-        tau = _HOLD_STIFFNESS_NM_PER_RAD * (self.q_hold - q) - _HOLD_DAMPING_NMS_PER_RAD * dq
         return ArmCommand(joint_position_rad=q, joint_torque_nm=tau)
 
 
-def run_fri_bench(seconds: float = 20.0, send_period_ms: int = 1, version: str = "2.7") -> dict:
+WAIT_MODES = ("busy", "sleep")
+
+
+def run_fri_bench(seconds: float = 20.0, send_period_ms: int = 1, version: str = "2.7", wait: str = "busy") -> dict:
     """Client vs emulator on 127.0.0.1 for `seconds` of TORQUE overlay; returns JSON-able numbers.
 
+    wait: "busy" (FriClient(busy_poll=True): the client spins on its socket, one CPU at 100 %) or
+    "sleep" (it sleeps in poll() between messages and wakes up with cold caches).
     cycles / answered / late_answers: monitoring messages during the overlay, answers the
     emulator accepted, answers later than one send period. rtt_us_*: emulator send to answer
-    receipt. client_us_*: client receive-to-send processing (parse, command, build, sendto).
+    receipt. client_us_*: client receive-to-send processing (parse, command, build, sendto), over
+    the client_samples commanding cycles answered (fewer than cycles if the overlay was aborted).
     """
+    if wait not in WAIT_MODES:
+        raise ValueError(f"wait must be one of {WAIT_MODES}, got {wait!r}")
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and 0 < seconds <= 3600):
         raise ValueError(f"seconds must be in (0, 3600], got {seconds!r}")
     if not (isinstance(send_period_ms, int) and send_period_ms >= 1):
@@ -98,7 +108,7 @@ def run_fri_bench(seconds: float = 20.0, send_period_ms: int = 1, version: str =
     context = multiprocessing.get_context("spawn")
     results = context.Queue()
     client_ns: list[int] = []
-    with FriClient(version, bind_host="127.0.0.1", port=0) as client:
+    with FriClient(version, bind_host="127.0.0.1", port=0, busy_poll=wait == "busy") as client:
         process = context.Process(target=_emulator_process, name="fri-emulator",
                                   args=(client.local_address, version, send_period_ms, float(seconds), results))
         process.start()
@@ -140,10 +150,11 @@ def run_fri_bench(seconds: float = 20.0, send_period_ms: int = 1, version: str =
         return round(float(np.percentile(values, q)), 1) if values.size else None
 
     return {
-        "version": version, "send_period_ms": send_period_ms, "seconds": float(seconds),
+        "version": version, "wait": wait, "send_period_ms": send_period_ms, "seconds": float(seconds),
         "cycles": outcome["cycles"], "answered": outcome["answered"], "late_answers": outcome["late_answers"],
         "rtt_us_p50": percentile(rtt_us, 50), "rtt_us_p99": percentile(rtt_us, 99),
         "client_us_p50": percentile(client_us, 50), "client_us_p99": percentile(client_us, 99),
+        "client_samples": int(client_us.size),
         "misses": outcome["misses"], "schedule_overruns": outcome["schedule_overruns"],
         "overlay_state_at_end": outcome["overlay_state_at_end"], "overlay_aborts": outcome["overlay_aborts"],
         "emulator_rejected": outcome["rejected"],

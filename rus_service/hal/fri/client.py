@@ -21,6 +21,28 @@ required field, a foreign message id, a joint array without exactly 7 values, a 
 sample needs missing) is dropped and counted per reason, never raised. When several
 datagrams are waiting, only the newest is answered; the older ones are dropped as "stale",
 so no command is ever computed for an older state than the newest one received.
+
+Waiting: by default receive() sleeps in poll() until a datagram arrives. With
+`busy_poll=True` it never sleeps: it polls the non-blocking socket with a zero timeout in a
+loop until a datagram or the timeout (no sched_yield() between polls: on a CPU shared with the
+busy-waiting emulator it handed the CPU to the emulator's spin and put ~500 us into every round
+trip). A sleeping process wakes up with cold caches (on the 2-CPU development VM a
+1 ms TORQUE cycle costs ~105 us receive-to-send at the median sleeping, ~50 us spinning, when the
+VM is otherwise idle); a spinning one keeps them warm. The price is one CPU at 100 % for as long as
+receive() waits, and it pays only on a CPU of its own: a loop pinned to an isolated core
+(`isolcpus`, see deploy/realtime-host.md). On shared, loaded CPUs it is worse than sleeping: an
+always-runnable process gets no wake-up preference, so a datagram can wait for a whole time slice
+of other work (on the loaded VM the emulator's overlay aborted within seconds while a sleeping
+client kept it). Under SCHED_FIFO the kernel's real-time throttling (sched_rt_runtime_us = 950000,
+the safety net deploy/realtime-host.md keeps) stops a loop that never sleeps for 50 ms of every
+second: a busy-polling loop runs at normal priority, alone on its isolated core. Other Python threads of the same process only get
+the GIL at the loop's system calls, and a CPU-bound one then delays it by up to the switch interval
+(5 ms): a busy-polling loop belongs in a process with no other busy threads.
+
+The receive-to-send path is kept short (it is the client's share of the send period): the joint
+arrays are read once as lists and turned into one (k, 7) array whose rows are the sample's
+arrays, and each answer layout (header only, + jointPosition, + jointTorque, + wrench) has its own
+command message built once and refilled in place.
 """
 from __future__ import annotations
 
@@ -30,6 +52,7 @@ import socket
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -69,6 +92,30 @@ _OVERLAY_TYPES = _members(OverlayType)
 _ALL_DRIVES_ACTIVE = [int(DriveState.ACTIVE)] * NUMBER_OF_JOINTS
 
 
+@dataclass(frozen=True, slots=True)
+class _Answer:
+    """A command message of one layout, built once, and the parts of it each answer refills.
+
+    joint_position: commandData.jointPosition.value (rad), or None for a header-only answer.
+    extra: commandData.jointTorque.value (Nm) or commandData.cartesianWrenchFeedForward.element
+      (N, Nm), or None. Every refill replaces all values, so nothing of an earlier answer remains.
+    """
+
+    message: Any
+    header: Any
+    joint_position: Any
+    extra: Any
+
+
+def _answer(protocol, with_position: bool, extra: tuple[str, str] | None = None) -> _Answer:
+    """A reusable command message, header id set; `extra` = (commandData field, repeated member)."""
+    message = protocol.command_message()
+    message.header.messageIdentifier = COMMAND_MESSAGE_ID
+    data = message.commandData
+    return _Answer(message, message.header, data.jointPosition.value if with_position else None,
+                   getattr(getattr(data, extra[0]), extra[1]) if extra is not None else None)
+
+
 @dataclass
 class FriClientCounters:
     """Cumulative counts since the client was created."""
@@ -86,14 +133,20 @@ class FriClient:
 
     version: one of rus_service.hal.fri.messages.FRI_VERSIONS ("1.11" .. "2.7"), chosen by config.
     event_capacity: the event queue keeps at most this many (oldest dropped first).
+    busy_poll: receive() spins on the socket instead of sleeping in poll(): warm caches and a
+      shorter receive-to-send path, for one CPU at 100 % while waiting (see the module docstring:
+      for a loop pinned to an isolated core only).
     """
 
     def __init__(self, version: str = "2.7", *, bind_host: str = "0.0.0.0", port: int = DEFAULT_CLIENT_PORT,
-                 event_capacity: int = 1024) -> None:
+                 event_capacity: int = 1024, busy_poll: bool = False) -> None:
         if not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port must be an integer 0..65535, got {port!r}")
         if not isinstance(event_capacity, int) or event_capacity < 1:
             raise ValueError(f"event_capacity must be a positive integer, got {event_capacity!r}")
+        if not isinstance(busy_poll, bool):
+            raise ValueError(f"busy_poll must be True or False, got {busy_poll!r}")
+        self.busy_poll = busy_poll
         self._protocol = fri_protocol(version)
         self.version = version
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -107,7 +160,13 @@ class FriClient:
         self._poller.register(self._socket.fileno(), select.POLLIN)
         self._best = self._protocol.monitoring_message()
         self._scratch = self._protocol.monitoring_message()
-        self._command = self._protocol.command_message()
+        self._best_joint_values: list[float] = []
+        self._best_has_ipo = False
+        self._best_has_commanded = False
+        self._header_answer = _answer(self._protocol, with_position=False)
+        self._position_answer = _answer(self._protocol, with_position=True)
+        self._torque_answer = _answer(self._protocol, True, ("jointTorque", "value"))
+        self._wrench_answer = _answer(self._protocol, True, ("cartesianWrenchFeedForward", "element"))
         self._sequence_counter = 0
         self._last_accepted_counter: int | None = None
         self._reply_address = None
@@ -144,6 +203,7 @@ class FriClient:
         """Wait up to timeout_s (s) for the newest valid monitoring message and return it as a sample.
 
         Returns None after timeout_s, with a ReceiveTimeout event. Invalid datagrams do not end the wait.
+        Sleeps in poll() while waiting, or spins (zero-timeout polls) with busy_poll.
         """
         if not isinstance(timeout_s, (int, float)) or not math.isfinite(timeout_s) or timeout_s < 0:
             raise ValueError(f"timeout_s must be a finite number >= 0, got {timeout_s!r}")
@@ -157,13 +217,17 @@ class FriClient:
                 self.counters.timeouts += 1
                 self._events.append(ReceiveTimeout(time.monotonic_ns(), float(timeout_s)))
                 return None
-            self._poller.poll(-(-remaining_ns // 1_000_000))   # ms, rounded up
+            if not self.busy_poll:
+                self._poller.poll(-(-remaining_ns // 1_000_000))   # ms, rounded up
 
     def _drain(self) -> bool:
-        """Read every waiting datagram; keep the newest valid one in self._best. True if one was found."""
+        """Read every waiting datagram; keep the newest valid one in self._best (and its joint
+        values in self._best_joint_values). True if one was found."""
         found = False
         sock = self._socket
-        while True:
+        poll = self._poller.poll
+        protocol = self._protocol
+        while poll(0):
             try:
                 datagram, address = sock.recvfrom(_RECV_BYTES)
             except (BlockingIOError, InterruptedError):
@@ -172,8 +236,8 @@ class FriClient:
             self.counters.datagrams += 1
             scratch = self._scratch
             try:
-                decode_datagram(datagram, scratch, self._protocol, MONITORING_MESSAGE_ID)
-                _check_monitoring_content(scratch, self._protocol.echoes_commanded_position)
+                decode_datagram(datagram, scratch, protocol, MONITORING_MESSAGE_ID)
+                joint_values, has_ipo, has_commanded = _joint_values(scratch, protocol.echoes_commanded_position)
             except DatagramError as error:
                 self._drop(error.reason, now_ns)
                 continue
@@ -190,6 +254,7 @@ class FriClient:
             if found:
                 self._drop("stale", now_ns)
             self._best, self._scratch = scratch, self._best
+            self._best_joint_values, self._best_has_ipo, self._best_has_commanded = joint_values, has_ipo, has_commanded
             self._best_receive_ns = now_ns
             self._reply_address = address
             self._last_accepted_counter = counter
@@ -223,14 +288,11 @@ class FriClient:
         else:
             self._received_since_answer += 1
             answer_expected = self._received_since_answer >= max(1, info.receiveMultiplier)
-        monitor = message.monitorData
         robot = message.robotInfo
         ipo = message.ipoData
-        timestamp = monitor.timestamp
-        fromiter, f64, n = np.fromiter, np.float64, NUMBER_OF_JOINTS
-        q_commanded = None
-        if self._protocol.echoes_commanded_position and monitor.HasField("commandedJointPosition"):
-            q_commanded = fromiter(monitor.commandedJointPosition.value, f64, n)
+        timestamp = message.monitorData.timestamp
+        # one array, one row per joint array: q, tau_measured, tau_ext, tau_commanded[, q_ipo][, q_commanded]
+        rows = np.array(self._best_joint_values, np.float64).reshape(-1, NUMBER_OF_JOINTS)
         sample = ArmSample(
             receive_ns,
             message.header.sequenceCounter,
@@ -242,13 +304,13 @@ class FriClient:
             _CONTROL_MODES.get(robot.controlMode, robot.controlMode),
             _COMMAND_MODES.get(ipo.clientCommandMode, ipo.clientCommandMode),
             _OVERLAY_TYPES.get(ipo.overlayType, ipo.overlayType),
-            list(robot.driveState) == _ALL_DRIVES_ACTIVE,
-            fromiter(monitor.measuredJointPosition.value, f64, n),
-            fromiter(monitor.measuredTorque.value, f64, n),
-            fromiter(monitor.externalTorque.value, f64, n),
-            fromiter(monitor.commandedTorque.value, f64, n),
-            q_commanded,
-            fromiter(ipo.jointPosition.value, f64, n) if ipo.HasField("jointPosition") else None,
+            robot.driveState == _ALL_DRIVES_ACTIVE,
+            rows[0],
+            rows[1],
+            rows[2],
+            rows[3],
+            rows[-1] if self._best_has_commanded else None,
+            rows[4] if self._best_has_ipo else None,
             answer_expected,
             info.sendPeriod * 1e-3,
         )   # positional, in ArmSample field order (keyword arguments cost time on this path)
@@ -270,30 +332,36 @@ class FriClient:
         sample = self._pending
         if sample is None or not sample.answer_expected:
             return None
-        message = self._command
-        message.Clear()
-        header = message.header
-        header.messageIdentifier = COMMAND_MESSAGE_ID
-        header.sequenceCounter = self._sequence_counter
-        header.reflectedSequenceCounter = sample.sequence_counter
-        state = sample.session_state
-        if state in COMMANDING_STATES:
-            data = message.commandData
+        position = extra = None
+        if sample.session_state in COMMANDING_STATES:
             if command is not None and command.joint_position_rad is not None:
                 position = command.joint_position_rad
             else:
                 position = sample.q_ipo_rad if sample.q_ipo_rad is not None else sample.q_rad
-            data.jointPosition.value.extend(position.tolist())
             mode = sample.command_mode
             if mode == ClientCommandMode.TORQUE:
+                answer = self._torque_answer
                 torque = command.joint_torque_nm if command is not None else None
-                data.jointTorque.value.extend(_ZEROS_7 if torque is None else torque.tolist())
+                extra = _ZEROS_7 if torque is None else torque.tolist()
             elif mode == ClientCommandMode.WRENCH:
+                answer = self._wrench_answer
                 wrench = command.wrench_ff if command is not None else None
-                data.cartesianWrenchFeedForward.element.extend(_ZEROS_6 if wrench is None else wrench.tolist())
+                extra = _ZEROS_6 if wrench is None else wrench.tolist()
+            else:
+                answer = self._position_answer
         elif self._protocol.echoes_commanded_position and sample.q_commanded_rad is not None:
-            message.commandData.jointPosition.value.extend(sample.q_commanded_rad.tolist())
-        datagram = encode_message(message, self._protocol)
+            answer = self._position_answer
+            position = sample.q_commanded_rad
+        else:
+            answer = self._header_answer
+        header = answer.header
+        header.sequenceCounter = self._sequence_counter
+        header.reflectedSequenceCounter = sample.sequence_counter
+        if position is not None:
+            answer.joint_position[:] = position.tolist()      # every value replaced: nothing of the last answer stays
+        if extra is not None:
+            answer.extra[:] = extra
+        datagram = encode_message(answer.message, self._protocol)
         self._pending = None
         try:
             self._socket.sendto(datagram, self._reply_address)
@@ -335,24 +403,52 @@ _SAMPLE_PARTS = ("connectionInfo", "robotInfo", "monitorData", "ipoData")
 _SAMPLE_ARRAYS = ("measuredJointPosition", "measuredTorque", "externalTorque", "commandedTorque")
 
 
-def _check_monitoring_content(message, has_commanded_position: bool) -> None:
-    """Every part a robot fills is present (the KUKA client would read stale values of a missing
-    one; this client drops the datagram) and every joint array has exactly 7 values."""
+def _joint_values(message, has_commanded_position: bool) -> tuple[list[float], bool, bool]:
+    """The joint arrays of a decoded monitoring message, checked, as one flat list of floats.
+
+    Order: measuredJointPosition, measuredTorque, externalTorque, commandedTorque (7 each,
+    rad / Nm), then ipoData.jointPosition if present, then monitorData.commandedJointPosition if
+    present and `has_commanded_position` (FRI 1.x). Returns (values, has_ipo, has_commanded).
+    Raises DatagramError "missing_field" when a part the robot always fills is absent (the KUKA
+    client would read stale values of it; this client drops the datagram), "wrong_joint_count"
+    when a joint array present has other than 7 values or robotInfo.numberOfJoints is not 7.
+    """
     for part in _SAMPLE_PARTS:
         if not message.HasField(part):
             raise DatagramError("missing_field", part)
     monitor = message.monitorData
-    for name in _SAMPLE_ARRAYS:
-        if not monitor.HasField(name):
-            raise DatagramError("missing_field", f"monitorData.{name}")
-        if len(getattr(monitor, name).value) != NUMBER_OF_JOINTS:
-            raise DatagramError("wrong_joint_count", f"monitorData.{name}")
-    if has_commanded_position and monitor.HasField("commandedJointPosition") \
-            and len(monitor.commandedJointPosition.value) != NUMBER_OF_JOINTS:
-        raise DatagramError("wrong_joint_count", "monitorData.commandedJointPosition")
+    q = monitor.measuredJointPosition.value[:]      # a slice of a repeated field is a list: cheap to check and join
+    tau_measured = monitor.measuredTorque.value[:]
+    tau_ext = monitor.externalTorque.value[:]
+    tau_commanded = monitor.commandedTorque.value[:]
+    if not len(q) == len(tau_measured) == len(tau_ext) == len(tau_commanded) == NUMBER_OF_JOINTS:
+        for name, row in zip(_SAMPLE_ARRAYS, (q, tau_measured, tau_ext, tau_commanded)):
+            if len(row) != NUMBER_OF_JOINTS:
+                raise DatagramError("wrong_joint_count" if monitor.HasField(name) else "missing_field",
+                                    f"monitorData.{name}")
+    values = q + tau_measured + tau_ext + tau_commanded
     ipo = message.ipoData
-    if ipo.HasField("jointPosition") and len(ipo.jointPosition.value) != NUMBER_OF_JOINTS:
-        raise DatagramError("wrong_joint_count", "ipoData.jointPosition")
-    robot = message.robotInfo
-    if robot.HasField("numberOfJoints") and robot.numberOfJoints != NUMBER_OF_JOINTS:
+    q_ipo = ipo.jointPosition.value[:]
+    has_ipo = _optional_row(q_ipo, ipo, "jointPosition", "ipoData")
+    if has_ipo:
+        values += q_ipo
+    has_commanded = False
+    if has_commanded_position:
+        q_commanded = monitor.commandedJointPosition.value[:]
+        has_commanded = _optional_row(q_commanded, monitor, "commandedJointPosition", "monitorData")
+        if has_commanded:
+            values += q_commanded
+    joints = message.robotInfo.numberOfJoints
+    if joints != NUMBER_OF_JOINTS and (joints or message.robotInfo.HasField("numberOfJoints")):
         raise DatagramError("wrong_joint_count", "robotInfo.numberOfJoints")
+    return values, has_ipo, has_commanded
+
+
+def _optional_row(row: list[float], parent, name: str, parent_name: str) -> bool:
+    """True if the optional joint array `parent.name` (read as `row`) is present with 7 values,
+    False if absent; DatagramError "wrong_joint_count" if present with another count."""
+    if len(row) == NUMBER_OF_JOINTS:
+        return True
+    if row or parent.HasField(name):
+        raise DatagramError("wrong_joint_count", f"{parent_name}.{name}")
+    return False

@@ -32,9 +32,8 @@ def decode_datagram(datagram: bytes, message, protocol: FriProtocol, expected_me
         payload = unframe_datagram(datagram, protocol.crc_framing)
     except FramingError as error:
         raise DatagramError(error.reason, str(error)) from None
-    message.Clear()
     try:
-        message.MergeFromString(payload)
+        message.ParseFromString(payload)        # clears the message first
     except DecodeError as error:
         raise DatagramError("parse_error", str(error)) from None
     if not message.IsInitialized():
