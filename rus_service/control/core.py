@@ -9,6 +9,7 @@ target retracting along the tool axis at the limited speed, then holding, until 
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -22,9 +23,9 @@ from rus_service.control.safety import SafetyInputs, SafetyLimits, SafetySupervi
 VELOCITY_FILTER_HZ = 150.0   # first-order low-pass on finite-difference joint velocities
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class CycleInput:
-    """Measurements of one cycle. Times are robot time, s."""
+    """Measurements of one cycle. Times are robot time, s. A value object: nothing mutates it."""
 
     t_s: float
     q: np.ndarray                    # (7,) measured joint positions, rad
@@ -35,10 +36,12 @@ class CycleInput:
     fri_quality_ok: bool = True
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class CycleOutput:
+    """What one cycle produced. Every array is fresh (callers may keep them); nothing mutates it."""
+
     tau_nm: np.ndarray               # (7,) what goes to the wire (guarded)
-    T_base_tool: np.ndarray          # measured tool pose
+    T_base_tool: np.ndarray          # measured tool pose, 4x4, base frame
     v_base_tool: np.ndarray          # (6,) tool twist, base axes
     wrench_tool: np.ndarray          # (6,) compensated contact wrench the tool applies, tool frame
     new_trip: Trip | None            # the trip that happened this cycle, if any
@@ -55,9 +58,10 @@ class ControlCore:
         q_lower, q_upper, _, _ = model.joint_limits()
         self.supervisor = SafetySupervisor(limits or SafetyLimits(), q_lower, q_upper)
         self.compensator = FTCompensator(load or tool_load(model.tool))
-        self._q_prev = q0.copy()
-        self._dq = np.zeros(7)
-        self._alpha = 1.0 - np.exp(-2.0 * np.pi * VELOCITY_FILTER_HZ * self.dt_s)
+        self._q_prev = q0.tolist()     # rad, and the filtered velocity (rad/s), as plain floats
+        self._dq = [0.0] * 7
+        self._alpha = float(1.0 - np.exp(-2.0 * np.pi * VELOCITY_FILTER_HZ * self.dt_s))
+        self._t_prev_s: float | None = None      # robot time of the previous cycle, s
         self._target_t_s = 0.0
         self._heartbeat_t_s = 0.0
         self._retract_from: np.ndarray | None = None
@@ -90,7 +94,7 @@ class ControlCore:
         """Explicit reset after a trip; hold where the tool is now. Raises if the cause persists."""
         if self.last_inputs is None:
             return
-        inputs = SafetyInputs(**{**self.last_inputs.__dict__, "target_age_s": 0.0, "heartbeat_age_s": 0.0})
+        inputs = dataclasses.replace(self.last_inputs, target_age_s=0.0, heartbeat_age_s=0.0)
         self.supervisor.reset(inputs)
         self._retract_from = None
         self._target_t_s = self._heartbeat_t_s = t_s
@@ -100,26 +104,38 @@ class ControlCore:
 
     def cycle(self, inp: CycleInput) -> CycleOutput:
         q = np.asarray(inp.q, dtype=float)
-        self._dq += self._alpha * ((q - self._q_prev) / self.dt_s - self._dq)
-        self._q_prev = q.copy()
-        T_tool, jac, T_sensor = self.model.kinematics_with_sensor(q)
-        twist = jac @ self._dq
-        wrench_tool = self.compensator.contact_wrench_tool(inp.ft_wrench_sensor, T_sensor[:3, :3])
-        inputs = SafetyInputs(
-            q=q, p_base_tool=T_tool[:3, 3], v_base_tool=twist[:3],
-            contact_force_n=math.hypot(*wrench_tool[:3].tolist()), ft_age_s=inp.t_s - inp.ft_t_s,
-            ft_saturated=inp.ft_saturated, ft_error=inp.ft_error, fri_quality_ok=inp.fri_quality_ok,
-            target_age_s=inp.t_s - self._target_t_s, heartbeat_age_s=inp.t_s - self._heartbeat_t_s,
-        )
+        q_list = q.tolist()
+        t_s = inp.t_s
+        # finite differences over the measured interval: a message the FRI client skipped as stale (it only
+        # answers the newest) spans two periods, which the nominal period would count as double speed
+        t_prev, self._t_prev_s = self._t_prev_s, t_s
+        dt_s = t_s - t_prev if t_prev is not None and t_s > t_prev else self.dt_s
+        alpha = self._alpha
+        self._dq = dq_list = [v + alpha * ((x - x_prev) / dt_s - v)
+                              for x, x_prev, v in zip(q_list, self._q_prev, self._dq)]
+        self._q_prev = q_list
+        dq = np.array(dq_list)
+        T_tool, jac, coriolis = self.model.control_terms(q, dq)
+        T_rows = T_tool.tolist()
+        (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz), _ = T_rows
+        twist = jac.dot(dq)
+        twist_list = twist.tolist()
+        # the sensor's axes are the tool's (RobotModel checks)
+        wrench_tool = self.compensator.contact_wrench_floats(np.asarray(inp.ft_wrench_sensor, dtype=float),
+                                                             ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)))
+        inputs = SafetyInputs(q_list, (px, py, pz), twist_list[:3],
+                              math.hypot(wrench_tool[0], wrench_tool[1], wrench_tool[2]), t_s - inp.ft_t_s,
+                              inp.ft_saturated, inp.ft_error, inp.fri_quality_ok, t_s - self._target_t_s,
+                              t_s - self._heartbeat_t_s)
         self.last_inputs = inputs
-        new_trip = self.supervisor.check(inp.t_s, inputs)
+        new_trip = self.supervisor.check(t_s, inputs)
         if new_trip is not None:
             self._retract_from = T_tool.copy()
             self.controller.set_gains(hold_gains(), blend_s=0.0)
         if self._retract_from is not None:
-            self.controller.set_target(self._retract_target(inp.t_s))
-        tau = self.controller.command(q, self._dq, T_tool, jac, twist)
-        out = CycleOutput(self.supervisor.guard_torque(tau), T_tool, twist, wrench_tool, new_trip)
+            self.controller.set_target(self._retract_target(t_s))
+        tau = self.controller.torque(q_list, dq_list, T_rows, T_tool[:3, :3], jac, twist_list, coriolis)
+        out = CycleOutput(self.supervisor.guard_torque(tau), T_tool, twist, np.array(wrench_tool), new_trip)
         self.last_output = out
         return out
 

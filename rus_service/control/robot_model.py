@@ -63,6 +63,11 @@ class RobotModel:
         self._zero_dq = np.zeros(N_JOINTS)
         self.frame_ids = {name: model.getFrameId(name) for name in FRAMES}
         self._tool_id = self.frame_ids["tool"]
+        self._sensor_id = self.frame_ids["ft_sensor"]
+        # The loop takes the F/T sensor's axes from the tool's pose (FTCompensator's convention: parallel axes).
+        if not np.array_equal(model.frames[self._sensor_id].placement.rotation,
+                              model.frames[self._tool_id].placement.rotation):
+            raise ValueError(f"{urdf_path(tool)}: the tool frame's axes must be parallel to the ft_sensor frame's")
         self.q_lower = model.lowerPositionLimit.copy()
         self.q_upper = model.upperPositionLimit.copy()
         self.dq_max = model.velocityLimit.copy()
@@ -103,8 +108,18 @@ class RobotModel:
         """(T_base_tool, 6x7 base-aligned tool Jacobian, T_base_ft_sensor) from one kinematics pass."""
         jac = pin.computeFrameJacobian(self.model, self.data, q, self._tool_id, pin.LOCAL_WORLD_ALIGNED)
         T_tool = pin.updateFramePlacement(self.model, self.data, self._tool_id).homogeneous
-        T_sensor = pin.updateFramePlacement(self.model, self.data, self.frame_ids["ft_sensor"]).homogeneous
+        T_sensor = pin.updateFramePlacement(self.model, self.data, self._sensor_id).homogeneous
         return T_tool, jac, T_sensor
+
+    def control_terms(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Everything the 1 kHz loop needs from the model, from one kinematics pass and one RNEA:
+        (T_base_tool 4x4, 6x7 base-aligned tool Jacobian, Coriolis and centrifugal torque C(q, dq) dq (7,) Nm),
+        fresh arrays. The F/T sensor's axes are the tool's (checked at construction), so R_base_ft_sensor is
+        T_base_tool[:3, :3]. q (rad) and dq (rad/s) must be (7,) float arrays (no checks: the loop's own)."""
+        model, data = self.model, self.data
+        jac = pin.computeFrameJacobian(model, data, q, self._tool_id, pin.LOCAL_WORLD_ALIGNED)
+        T_tool = pin.updateFramePlacement(model, data, self._tool_id).homogeneous
+        return T_tool, jac, pin.rnea(self._model_no_gravity, self._data_no_gravity, q, dq, self._zero_dq)
 
     # --- dynamics ---------------------------------------------------------------------------------------
 

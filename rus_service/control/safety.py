@@ -8,6 +8,7 @@ explicit `reset()`; the supervisor refuses the reset while the tripping conditio
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -58,13 +59,14 @@ class SafetyLimits:
                 raise ValueError(f"{name} must be positive")
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class SafetyInputs:
-    """What the supervisor looks at in one cycle. Ages are in seconds of robot time."""
+    """What the supervisor looks at in one cycle. Ages are in seconds of robot time. Vectors are arrays or
+    sequences of floats (the control core passes plain lists). A value object: nothing mutates it."""
 
-    q: np.ndarray                   # (7,) rad
-    p_base_tool: np.ndarray         # (3,) tool tip, base frame, m
-    v_base_tool: np.ndarray         # (3,) tool tip linear velocity, base frame, m/s
+    q: Sequence[float]              # (7,) rad
+    p_base_tool: Sequence[float]    # (3,) tool tip, base frame, m
+    v_base_tool: Sequence[float]    # (3,) tool tip linear velocity, base frame, m/s
     contact_force_n: float          # norm of the compensated contact force, N
     ft_age_s: float                 # since the newest fresh F/T sample
     ft_saturated: bool
@@ -88,7 +90,7 @@ class SafetySupervisor:
         self.q_upper = np.asarray(q_upper, dtype=float)
         self.trip: Trip | None = None
         self.max_force_since_trip_n = 0.0
-        self._tau_prev: np.ndarray | None = None
+        self._tau_prev: list[float] | None = None    # the last command sent (Nm)
         self.estop_requested = False
         # the limits as plain floats for the per-cycle checks (limits and ranges are fixed at construction)
         m = limits.joint_margin_rad
@@ -96,8 +98,9 @@ class SafetySupervisor:
         self._q_max_ok = (self.q_upper - m).tolist()
         self._workspace_min = limits.workspace_min_m.tolist()
         self._workspace_max = limits.workspace_max_m.tolist()
-        self._tau_max = limits.tau_max_nm
-        self._tau_min = -limits.tau_max_nm
+        self._tau_max = limits.tau_max_nm.tolist()
+        self._tau_min = (-limits.tau_max_nm).tolist()
+        self._dtau_max = limits.dtau_max_nm_per_cycle.tolist()
 
     @property
     def tripped(self) -> bool:
@@ -118,15 +121,15 @@ class SafetySupervisor:
             return TripReason.FORCE_LIMIT, f"contact force {s.contact_force_n:.2f} N > {lim.max_force_n:.2f} N"
         if not s.fri_quality_ok:
             return TripReason.FRI_QUALITY, "FRI connection quality below GOOD"
-        vx, vy, vz = np.asarray(s.v_base_tool, dtype=float).tolist()
+        vx, vy, vz = s.v_base_tool
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if speed > lim.max_tool_speed_m_s:
             return TripReason.TOOL_SPEED, f"tool speed {speed:.3f} m/s > {lim.max_tool_speed_m_s:.3f} m/s"
-        px, py, pz = p = np.asarray(s.p_base_tool, dtype=float).tolist()
+        px, py, pz = s.p_base_tool
         (lx, ly, lz), (hx, hy, hz) = self._workspace_min, self._workspace_max
         if px < lx or py < ly or pz < lz or px > hx or py > hy or pz > hz:
-            return TripReason.WORKSPACE, f"tool at {np.round(p, 4).tolist()} m outside the workspace box"
-        for j, (qj, lo, hi) in enumerate(zip(np.asarray(s.q, dtype=float).tolist(), self._q_min_ok, self._q_max_ok)):
+            return TripReason.WORKSPACE, f"tool at {np.round([px, py, pz], 4).tolist()} m outside the workspace box"
+        for j, (qj, lo, hi) in enumerate(zip(s.q, self._q_min_ok, self._q_max_ok)):
             if qj < lo or qj > hi:
                 return TripReason.JOINT_LIMIT, f"joint A{j + 1} within the range margin"
         if s.target_age_s > lim.target_timeout_s:
@@ -148,16 +151,25 @@ class SafetySupervisor:
         return self.trip
 
     def guard_torque(self, tau_nm: np.ndarray) -> np.ndarray:
-        """Clamp a torque command to the iiwa limits and the per-cycle rate limit; returns what goes out."""
-        tau = np.asarray(tau_nm, dtype=float)
-        if not all_finite(tau.tolist()):      # a broken controller output never reaches the wire
-            tau = np.zeros(7) if self._tau_prev is None else self._tau_prev.copy()
-        tau = np.minimum(np.maximum(tau, self._tau_min), self._tau_max)
-        if self._tau_prev is not None:
-            dtau = self.limits.dtau_max_nm_per_cycle
-            tau = np.minimum(np.maximum(tau, self._tau_prev - dtau), self._tau_prev + dtau)
-        self._tau_prev = tau
-        return tau
+        """Clamp a torque command to the iiwa limits and the per-cycle rate limit; returns what goes out
+        (Nm, (7,), a fresh array)."""
+        tau = np.asarray(tau_nm, dtype=float).tolist()
+        prev = self._tau_prev
+        if not all_finite(tau):      # a broken controller output never reaches the wire
+            tau = [0.0] * 7 if prev is None else prev
+        guarded = []
+        if prev is None:
+            for t, lo, hi in zip(tau, self._tau_min, self._tau_max):
+                t = lo if t < lo else t
+                guarded.append(hi if t > hi else t)
+        else:                        # the magnitude clamp, then the rate clamp about the previous command
+            for t, lo, hi, p, d in zip(tau, self._tau_min, self._tau_max, prev, self._dtau_max):
+                t = lo if t < lo else t
+                t = hi if t > hi else t
+                t = p - d if t < p - d else t
+                guarded.append(p + d if t > p + d else t)
+        self._tau_prev = guarded
+        return np.array(guarded)
 
     def reset(self, s: SafetyInputs) -> None:
         """Clear a trip on explicit request. Refused (ValueError) while a violation persists."""
