@@ -28,7 +28,7 @@ from rus_service.control.impedance import hold_gains, scan_gains
 from rus_service.control.motion import Approach, Dwell, LinearMove, Primitive, Sweep, Tilt
 from rus_service.control.tactile_sweep import run_tactile_sweep
 from rus_service.perception.tactile_signal import BONE, ENTRANCE, EXIT, resample_sweep
-from rus_service.perception.ultrasound import FanMotionTrigger, View, classify_frame_view
+from rus_service.perception.ultrasound import FanMotionTrigger, View, classify_frame_view, pixel_to_probe
 from rus_service.planning.cpd import RegistrationRefused, register_rigid_cpd
 from rus_service.planning.intercostal import apply_transform, fan_tilt_angle
 from rus_service.planning.registration_eval import phantom_frame_from_corners, planar
@@ -45,6 +45,14 @@ RGBD_POINTS = 30000
 BMODE_PERIOD_CYCLES = 100      # frames classified at 10 Hz of robot time (0.5 mm apart at 5 mm/s)
 US_SPEED_M_S = 5e-3
 FAN_MIN_RUN = 3                # frames that confirm a view before a transition counts
+# The target search band of the session's frames: under the probe pressing at 3 N the tissue is
+# compressed by about 3 mm, so the pleural line lies at about 9 mm and the target's top at about 12 mm
+# (the template's TARGET_BAND_M, from frames without indentation, would cut the top off). Where the
+# pleural line lies deeper than the band's top, what lies above it is not the target (reject_band_top).
+US_TARGET_BAND_M = (10e-3, TARGET_BAND_M[1])
+FAN_MOVE_FRACTIONS = (-0.4, -0.05, 0.3, 0.65, 1.0)   # of L_adj: where the fan motion tilts (see fan_moves)
+VIEW_LIMIT_MARGIN_M = 1.0e-3   # outline pixels this close to where the view ends are not the target's
+                               # (the segmentation's 0.4 mm smoothing blurs the edge of a shadow)
 
 
 class SessionAborted(Exception):
@@ -90,7 +98,7 @@ class SessionResult:
     registration: dict = field(default_factory=dict)
     path_template: np.ndarray | None = None                # (2, 3) template path start, end
     path_base: np.ndarray | None = None                    # (2, 3) mapped start, end (base frame)
-    frames: list = field(default_factory=list)             # (t_s, T_base_probe, view, centroid_px or None)
+    frames: list = field(default_factory=list)             # (t_s, T_base_probe, view, TargetSegmentation, unseen columns)
     fan_motions: list = field(default_factory=list)
     target_points_base: np.ndarray | None = None
     stage_s: dict = field(default_factory=dict)
@@ -436,73 +444,124 @@ class ScanProcedure:
 
     def _capture(self):
         seq, t_s, image, T_base_probe = self.devices.bmode_frame()
-        fv = classify_frame_view(image, self.devices.pixel_spacing_m, target_band_m=TARGET_BAND_M,
-                                 min_target_height_m=TARGET_MIN_HEIGHT_M)
+        fv = classify_frame_view(image, self.devices.pixel_spacing_m, target_band_m=US_TARGET_BAND_M,
+                                 min_target_height_m=TARGET_MIN_HEIGHT_M, reject_band_top=True)
         seg = fv.target
         view = fv.view
-        self.result.frames.append((t_s, T_base_probe, view.value, seg, fv.bone.columns))
+        self.result.frames.append((t_s, T_base_probe, view.value, seg, fv.unseen_columns))
         self.options.on_data("us_image", {"image": image, "seq": seq, "t_s": t_s, "T_base_image": T_base_probe})
         return view, (seg.centroid_px if seg.found else None)
 
     def _fan_motion(self, transition, direction: np.ndarray, centroid_px) -> None:
-        """Seed paper Sec. III-D-2: move by L_adj into the gap, tilt by theta towards the hidden target,
-        image, tilt back and return; the sweep then continues from where it was."""
-        run = self.runner
+        """Seed paper Sec. III-D-2: move by L_adj into the gap, tilt by theta (Eq. 5) towards the hidden
+        target, image, tilt back and return; the sweep then continues from where it was.
+
+        The tilt is made from five positions around the transition, the last L_adj into the gap
+        (the paper's): a rib crosses the 40 mm aperture obliquely, so its shadow leaves (or reaches)
+        the target over 10-20 mm of path, and one tilt reaches under the rib only where its edge
+        lies about 8 mm behind the probe (see fan_moves)."""
         leaving_bone = transition.from_view == View.BONE      # the hidden part lies behind: move on, look back
         l_adj = self.options.fan_l_adj_m if leaving_bone else -self.options.fan_l_adj_m
         c_h_px = centroid_px[1] if centroid_px is not None else self.template.target_depth_m / self.devices.pixel_spacing_m
         theta = fan_tilt_angle(l_adj, c_h_px, self.devices.pixel_spacing_m)
-        T_here = run.observation().T_base_tool
-        move = Sweep(T_here, direction * np.sign(l_adj), abs(l_adj), US_SPEED_M_S * 2)
-        run.run(move, max_s=10.0)
-        T_moved = run.observation().T_base_tool
-        # Rotating about the aperture axis (tool x) turns the beam along the elevation (scan) direction.
-        tilt = Tilt(T_moved, np.sign(-l_adj * (T_moved[:3, 1] @ direction)) * abs(theta), axis_tool=(1.0, 0.0, 0.0))
-        n_frames = 0
+        T_transition = self.runner.core.controller.T_base_tool_d      # the sweep's commanded pose
+        for move_m in fan_moves(l_adj):
+            self._tilt_and_image(T_transition, direction, move_m, l_adj, theta)
+        self.result.fan_motions.append({"t_s": self.runner.t_s, "l_adj_m": l_adj, "theta_rad": float(theta),
+                                        "from": transition.from_view.value, "to": transition.to_view.value})
+
+    def _tilt_and_image(self, T_transition: np.ndarray, direction: np.ndarray, move_m: float, l_adj: float,
+                        theta: float) -> None:
+        """From the commanded pose at the transition, move by move_m along the scan direction (m, signed),
+        tilt by |theta| so that the beam looks back against sgn(l_adj) along the path, image during the
+        tilt and at full tilt, tilt back and return to the transition pose. Every target is set from the
+        commanded transition pose, not from where the compliant, sliding probe lags behind it, so that
+        the tilts do not drift and the sweep resumes where it was."""
+        run = self.runner
+        if move_m:
+            run.run(Sweep(T_transition, direction * np.sign(move_m), abs(move_m), US_SPEED_M_S * 2), max_s=10.0)
+        T_moved = run.core.controller.T_base_tool_d
+        tilt = Tilt(T_moved, fan_tilt_about_aperture(l_adj, T_moved[:3, 1] @ direction, theta), axis_tool=(1.0, 0.0, 0.0))
+        n_cycles = 0
         while tilt.outcome is None:
             T = tilt.update(run.observation())
             run.cycle(T)
-            n_frames += 1
-            if n_frames % BMODE_PERIOD_CYCLES == 0:
+            n_cycles += 1
+            if n_cycles % BMODE_PERIOD_CYCLES == 0:
                 self._capture()
         for _ in range(5):                          # image at the full tilt
             for _ in range(BMODE_PERIOD_CYCLES):
                 run.cycle(T)
             self._capture()
-        run.run(Tilt(run.observation().T_base_tool, -tilt.angle, axis_tool=(1.0, 0.0, 0.0)), max_s=10.0)
-        back = Sweep(run.observation().T_base_tool, -direction * np.sign(l_adj), abs(l_adj), US_SPEED_M_S * 2)
-        run.run(back, max_s=10.0)
-        self.result.fan_motions.append({"t_s": run.t_s, "l_adj_m": l_adj, "theta_rad": float(theta),
-                                        "from": transition.from_view.value, "to": transition.to_view.value})
+        run.run(Tilt(T, -tilt.angle, axis_tool=(1.0, 0.0, 0.0)), max_s=10.0)
+        if move_m:
+            run.run(Sweep(run.core.controller.T_base_tool_d, -direction * np.sign(move_m), abs(move_m),
+                          US_SPEED_M_S * 2), max_s=10.0)
 
     def reconstruct(self) -> None:
-        """The target's outline in every frame that shows it, placed in the base frame by the probe pose.
-
-        Only true boundary pixels count: an outline pixel on the search band's limits or next to a
-        shadowed (bone) column is where the view ended, not where the target does.
-        """
-        pts = []
-        s = self.devices.pixel_spacing_m
-        r0, r1 = int(TARGET_BAND_M[0] / s), int(TARGET_BAND_M[1] / s) - 1
-        for t_s, T_base_probe, view, seg, bone_columns in self.result.frames:
-            if seg is None or not seg.found:
-                continue
-            mask = seg.mask
-            edge = mask & ~_eroded(mask)
-            blocked = np.zeros_like(mask)
-            blocked[: r0 + 2] = blocked[r1 - 1:] = True
-            shadow = _dilated_columns(bone_columns, 3)
-            blocked[:, shadow] = True
-            blocked[:, :3] = blocked[:, -3:] = True
-            v, u = np.nonzero(edge & ~blocked)
-            x = (u + 0.5) * s - mask.shape[1] * s / 2.0
-            z = (v + 0.5) * s
-            p_probe = np.column_stack([x, np.zeros_like(x), z])
-            pts.append(p_probe @ T_base_probe[:3, :3].T + T_base_probe[:3, 3])
-        self.result.target_points_base = largest_clusters(np.vstack(pts)) if pts else np.zeros((0, 3))
+        """The target's surface: the outlines of the segmented, tracked frames in the base frame."""
+        points = target_outline_points(self.result.frames, self.devices.pixel_spacing_m, US_TARGET_BAND_M)
+        self.result.target_points_base = largest_clusters(points) if len(points) else np.zeros((0, 3))
 
     def _q(self) -> np.ndarray:
         return self.runner.runner.q()
+
+
+def fan_moves(l_adj_m: float) -> tuple[float, ...]:
+    """Where a fan motion tilts, as moves along the scan direction from the transition pose (m, signed):
+    from 0.4 L_adj back over the rib to L_adj into the gap, 0.35 L_adj (3.5 mm) apart.
+
+    A tilt by theta (Eq. 5, about 27 deg) sees furthest under a rib when the probe stands about
+    16 mm x tan(theta) ~ 8 mm from the rib's edge (the beam just passes under the rib's lower corner).
+    An oblique rib's edge crosses the target's width over about 12 mm of path, and the confirmed
+    transition comes when most of it has been passed (leaving) or reached (approaching); the tilts
+    put the probe within about 2 mm of that distance from every part of the edge (a tilt's reach
+    under the rib falls by the probe's distance from it)."""
+    return tuple(f * l_adj_m for f in FAN_MOVE_FRACTIONS)
+
+
+def fan_tilt_about_aperture(l_adj_m: float, elevation_along_scan: float, theta_rad: float) -> float:
+    """Tilt angle about the probe's aperture axis (tool x), rad, for a fan motion that moved by l_adj_m
+    (positive: with the scan direction) and looks back at the target the rib hid.
+
+    A rotation by +a about tool x turns the beam (tool z) towards -y_tool (z' = cos a z - sin a y), so
+    looking against sgn(l_adj) along the scan direction needs sgn(a) = sgn(l_adj) when the elevation
+    axis y_tool points along the scan direction (elevation_along_scan = y_tool . direction > 0), the
+    opposite when the probe is turned by 180 deg."""
+    if not (np.isfinite(l_adj_m) and l_adj_m != 0):
+        raise ValueError(f"l_adj_m: {l_adj_m} must be finite and non-zero")
+    if not (np.isfinite(elevation_along_scan) and elevation_along_scan != 0):
+        raise ValueError("elevation_along_scan: the elevation axis must not be normal to the scan direction")
+    return float(np.sign(l_adj_m * elevation_along_scan) * abs(theta_rad))
+
+
+def target_outline_points(frames, pixel_spacing_m: float, band_m: tuple[float, float],
+                          margin_m: float = VIEW_LIMIT_MARGIN_M) -> np.ndarray:
+    """(N, 3) points (base frame, m) on the target's outline in every frame that shows it.
+
+    frames: SessionResult.frames, (t_s, T_base_probe, view, TargetSegmentation or None, unseen
+    columns (W,) bool). An outline pixel counts only where the view did not end: pixels within
+    margin_m of the search band's top or bottom, of the image's sides or of a column that is not
+    seen (bone surface or acoustic shadow) lie where the view stopped, not where the target does.
+    Pixel centres map to the probe frame by pixel_to_probe (docs/contracts.md: x lateral, z depth).
+    """
+    s = float(pixel_spacing_m)
+    margin = int(np.ceil(margin_m / s))
+    r0, r1 = int(band_m[0] / s), int(np.ceil(band_m[1] / s))
+    pts = []
+    for _, T_base_probe, _, seg, unseen_columns in frames:
+        if seg is None or not seg.found:
+            continue
+        mask = seg.mask
+        edge = mask & ~_eroded(mask)
+        rows = np.arange(mask.shape[0])
+        cols_ok = ~_dilated_columns(np.asarray(unseen_columns, dtype=bool), margin)
+        cols_ok[:margin] = cols_ok[len(cols_ok) - margin:] = False
+        rows_ok = (rows >= r0 + margin) & (rows < r1 - margin)
+        v, u = np.nonzero(edge & rows_ok[:, None] & cols_ok[None, :])
+        p_probe = pixel_to_probe(u, v, mask.shape[1], s)
+        pts.append(p_probe @ T_base_probe[:3, :3].T + T_base_probe[:3, 3])
+    return np.vstack(pts) if pts else np.zeros((0, 3))
 
 
 def largest_clusters(points: np.ndarray, voxel_m: float = 0.5e-3, eps_m: float = 2e-3,
@@ -528,4 +587,4 @@ def _eroded(mask: np.ndarray) -> np.ndarray:
 def _dilated_columns(columns: np.ndarray, width: int) -> np.ndarray:
     from scipy import ndimage
 
-    return ndimage.binary_dilation(np.asarray(columns, dtype=bool), iterations=width)
+    return ndimage.binary_dilation(columns, iterations=width) if width > 0 and columns.any() else columns.copy()

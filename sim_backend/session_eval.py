@@ -118,6 +118,7 @@ def eval_sessions(trials: int = 2, seed: int = 0, phantom: str = "C", workers: i
         "path_paired_mm": _stats(x["path_paired_mm"] for x in m),
         "target_mnnd_mm": _stats(x.get("target_mnnd_mm") for x in m),
         "target_hausdorff_mm": _stats(x.get("target_hausdorff_mm") for x in m),
+        "target_hausdorff_covered_mm": _stats(x.get("target_hausdorff_covered_mm") for x in m),
         "fan_motions": _stats(x["fan_motions"] for x in m),
         "session_s": _stats(r["session_s"] for r in results),
         "paper": PAPER,

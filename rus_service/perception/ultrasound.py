@@ -109,7 +109,8 @@ class TargetSegmentation:
 def segment_target(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
                    depth_band_m: tuple[float, float] | None = None, target_brighter: bool = True,
                    smoothing_m: float = 0.4e-3, min_area_m2: float = 4e-6, min_contrast: float = 4.0,
-                   exclude_columns: np.ndarray | None = None, min_height_m: float = 0.0) -> TargetSegmentation:
+                   exclude_columns: np.ndarray | None = None, min_height_m: float = 0.0,
+                   reject_band_top: bool = False) -> TargetSegmentation:
     """Segment the target: smooth the speckle, Otsu threshold inside the depth band, keep the largest component.
 
     depth_band_m: (z0, z1) depth range searched, m (e.g. below the bone/skin region); None = whole image.
@@ -118,8 +119,12 @@ def segment_target(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
     min_area_m2, min_contrast: a smaller or less distinct largest component means "no target"
     (default 4 mm^2; 4 background standard deviations: plain speckle split at its Otsu level
     scores about 1, a target 4 x brighter about 14).
-    min_height_m: components thinner than this along the depth axis are not candidates (reverberation
-    A-lines below the pleura are bright, wide and about 1 mm thin; a target is a blob).
+    min_height_m: components thinner than this along the depth axis in every column are not candidates
+    (the pleural line and the reverberation A-lines below it are bright, wide and about 1 mm thin,
+    oblique ones too; a target is a blob).
+    reject_band_top: components reaching the band's top row are not candidates: with the band's top
+    above the pleural line, the tissue between them is Otsu's bright class against the dimmer lung,
+    and a target whose top the band cuts is not seen whole.
     """
     img = _image(image)
     su, sv = _spacing(pixel_spacing_m)
@@ -146,10 +151,16 @@ def segment_target(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
         return not_found(threshold, 0.0)
     sizes = np.bincount(labels.ravel())[1:]
     if min_height_m > 0:
-        heights = np.array([(sl[0].stop - sl[0].start) * sv for sl in ndimage.find_objects(labels)])
+        # A component's height is its tallest column: an oblique thin line spans many rows but is
+        # thin in every column.
+        per_column = np.bincount((labels * img.shape[1] + np.arange(img.shape[1])).ravel(),
+                                 minlength=(n + 1) * img.shape[1]).reshape(n + 1, img.shape[1])
+        heights = per_column[1:].max(axis=1) * sv
         sizes = np.where(heights >= min_height_m, sizes, 0)
-        if not sizes.any():
-            return not_found(threshold, 0.0)
+    if reject_band_top:
+        sizes[np.unique(labels[r0][labels[r0] > 0]) - 1] = 0
+    if not sizes.any():
+        return not_found(threshold, 0.0)
     largest = ndimage.binary_fill_holes(labels == int(np.argmax(sizes)) + 1) & search
     area = int(largest.sum())
     rest = smooth[search & ~largest]
@@ -265,6 +276,32 @@ def bone_surface_points_from_frame(image: np.ndarray, T_base_probe: np.ndarray,
     return p_probe @ T[:3, :3].T + T[:3, 3]
 
 
+def detect_shadow_columns(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
+                          depth_band_m: tuple[float, float] | None = None, max_ratio: float = 0.25,
+                          smoothing_m: float = 0.1e-3) -> np.ndarray:
+    """(W,) bool: columns in acoustic shadow over depth_band_m (m; None = the whole image).
+
+    A column is shadowed when the median of its smoothed levels in the band is at most max_ratio
+    times the level of the lit columns (the 90th percentile of the column medians). A complete
+    shadow is black whatever lies beneath it, while tissue, lung and a hypoechoic rim keep a
+    speckle level well above a quarter of the lit one. This finds the shadow of bone whose echo
+    the bone-surface detector misses (a rib's steep flanks reflect little at oblique incidence);
+    a band with no lit column at all is shadowed everywhere (nothing is seen). The smoothing is
+    light (the median over the band already averages the speckle) so that the thin shadow of a
+    rib's corner, a few columns wide, is found too.
+    """
+    img = _image(image)
+    su, sv = _spacing(pixel_spacing_m)
+    if not 0 < max_ratio < 1:
+        raise ValueError("max_ratio: must be in (0, 1)")
+    if smoothing_m < 0:
+        raise ValueError("smoothing_m: must be >= 0")
+    r0, r1 = _rows(depth_band_m, img.shape[0], sv)
+    smooth = ndimage.gaussian_filter(img, sigma=(smoothing_m / sv, smoothing_m / su)) if smoothing_m else img
+    level = np.median(smooth[r0:r1], axis=0)
+    return level <= max_ratio * np.percentile(level, 90)
+
+
 class View(str, Enum):
     """What a frame shows under the probe."""
 
@@ -275,30 +312,41 @@ class View(str, Enum):
 
 @dataclass(frozen=True)
 class FrameView:
+    """What a frame shows: its view, the bone surface, the columns in acoustic shadow over the
+    target band ((W,) bool) and the target segmented outside bone and shadow."""
+
     view: View
     bone: BoneSurface
+    shadow_columns: np.ndarray
     target: TargetSegmentation
+
+    @property
+    def unseen_columns(self) -> np.ndarray:
+        """(W,) bool: columns where the target band is not seen (bone surface or shadow)."""
+        return self.bone.columns | self.shadow_columns
 
 
 def classify_frame_view(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
                         target_band_m: tuple[float, float] | None = None,
                         min_bone_fraction: float = 0.2, target_brighter: bool = True,
-                        min_target_height_m: float = 0.0) -> FrameView:
+                        min_target_height_m: float = 0.0, reject_band_top: bool = False) -> FrameView:
     """BONE if a bone surface spans >= min_bone_fraction of the columns, else TARGET if the
-    target is segmented (outside the bone columns, inside target_band_m), else NONE."""
+    target is segmented (outside the bone and shadow columns, inside target_band_m), else NONE.
+    min_target_height_m, reject_band_top: see segment_target."""
     if not 0 < min_bone_fraction <= 1:
         raise ValueError("min_bone_fraction: must be in (0, 1]")
     bone = detect_bone_surface(image, pixel_spacing_m)
+    shadow = detect_shadow_columns(image, pixel_spacing_m, depth_band_m=target_band_m)
     target = segment_target(image, pixel_spacing_m, depth_band_m=target_band_m,
-                            target_brighter=target_brighter, exclude_columns=bone.columns,
-                            min_height_m=min_target_height_m)
+                            target_brighter=target_brighter, exclude_columns=bone.columns | shadow,
+                            min_height_m=min_target_height_m, reject_band_top=reject_band_top)
     if bone.fraction >= min_bone_fraction:
         view = View.BONE
     elif target.found:
         view = View.TARGET
     else:
         view = View.NONE
-    return FrameView(view=view, bone=bone, target=target)
+    return FrameView(view=view, bone=bone, shadow_columns=shadow, target=target)
 
 
 @dataclass(frozen=True)
