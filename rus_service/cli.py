@@ -44,7 +44,8 @@ def cmd_sim_bench(args) -> int:
 def cmd_bench_fri(args) -> int:
     from rus_service.hal.fri.bench import run_fri_bench
 
-    _print_json(run_fri_bench(seconds=args.seconds, send_period_ms=args.period_ms, version=args.version))
+    _print_json(run_fri_bench(seconds=args.seconds, send_period_ms=args.period_ms, version=args.version,
+                              wait=args.wait))
     return 0
 
 
@@ -134,7 +135,7 @@ def register_planning(groups: dict) -> None:
 def cmd_daemon(args) -> int:
     from dataclasses import replace
 
-    from rus_service.config import Config, ConfigError, load_config
+    from rus_service.config import Config, ConfigError, checked, load_config
     from rus_service.daemon import run_daemon
 
     if not args.sim and not args.config:
@@ -151,6 +152,12 @@ def cmd_daemon(args) -> int:
         config = replace(config, bus=replace(config.bus, robot=args.robot))
     if args.phantom:
         config = replace(config, sim=replace(config.sim, phantom=args.phantom))
+    if args.transport:
+        try:
+            config = checked(replace(config, sim=replace(config.sim, transport=args.transport)))
+        except ConfigError as exc:
+            print(f"rus daemon: config error: {exc}", file=sys.stderr)
+            return 2
     out = Path(args.out or config.recording.out_dir)
     return run_daemon(config, out, sim=args.sim)
 
@@ -158,7 +165,7 @@ def cmd_daemon(args) -> int:
 def cmd_demo(args) -> int:
     from rus_service.demo import run_demo
 
-    return run_demo(Path(args.out), seed=args.seed)
+    return run_demo(Path(args.out), seed=args.seed, transport=args.transport)
 
 
 GROUPS = {
@@ -184,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job: a whole simulated scan session through the daemon and the client")
     p.add_argument("--out", required=True, help="output folder: report, figures, MCAP log")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--transport", choices=("wire", "inprocess"), default="inprocess",
+                   help="inprocess (default): the control core in the daemon, ~4 min; wire: the real-time process "
+                        "with the real FRI and Net F/T drivers against the emulators, ~18 min on 2 cores")
     p.set_defaults(func=cmd_demo)
     register_client(sub)
     register_perception(groups)
@@ -194,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", nargs="*", help="Zenoh listen endpoints (override the config)")
     p.add_argument("--robot", help="robot name (override the config)")
     p.add_argument("--phantom", help="simulation: phantom preset or spec (override the config)")
+    p.add_argument("--transport", choices=("wire", "inprocess"), help="simulation: [sim] transport (override the config)")
     p.set_defaults(func=cmd_daemon)
     p = sub.add_parser("record", help="record a robot's Zenoh streams to MCAP (runs until SIGTERM)")
     p.add_argument("--robot", required=True)
@@ -238,6 +249,8 @@ def register_bench(groups: dict) -> None:
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--period-ms", type=int, default=1, choices=(1, 2, 5, 10))
     p.add_argument("--version", default="2.7", choices=("1.11", "1.14", "1.15", "1.16", "2.5", "2.7"))
+    p.add_argument("--wait", default="busy", choices=("busy", "sleep"),
+                   help="busy: the client spins on its socket (one CPU at 100 %%); sleep: it sleeps in poll()")
     p.set_defaults(func=cmd_bench_fri)
 
 

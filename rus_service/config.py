@@ -32,6 +32,8 @@ class FriSection:
     bind_host: str = "0.0.0.0"
     port: int = 30200
     receive_timeout_s: float = 0.1
+    busy_poll: bool = False                 # spin on the socket (isolated core only: deploy/realtime-host.md)
+    realtime_priority: int = 80             # SCHED_FIFO priority of the real-time process; 0: normal scheduling
 
 
 @dataclass(frozen=True)
@@ -96,6 +98,9 @@ class SimSection:
     seed: int = 0
     random_pose: bool = True                # the phantom at a random pose on the table
     lockstep: bool = True                   # simulated time as fast as possible (False: wall clock)
+    # "wire": the real-time control process with the real FRI client and Net F/T driver against the cell's
+    # wire-level emulators (lock-step); "inprocess": the control core in the daemon, no wire (faster)
+    transport: str = "wire"
 
 
 @dataclass(frozen=True)
@@ -115,13 +120,14 @@ _CHOICES = {
     "fri.version": ("1.11", "1.14", "1.15", "1.16", "2.5", "2.7"),
     "ft.kind": ("netft", "serial"), "ft.mode": ("realtime", "buffered"),
     "grabber.pixel_format": ("YUYV", "NV12", "BGR3", "RGB3", "GREY"), "scan.corners_source": ("rgbd", "operator"),
+    "sim.transport": ("wire", "inprocess"),
 }
 _RANGES = {
     "fri.port": (1, 65535), "ft.rdt_port": (1, 65535), "ft.http_port": (1, 65535), "ft.rdt_rate_hz": (1, 7000),
     "grabber.buffers": (2, 4), "control.max_force_n": (0.5, 30.0), "control.max_tool_speed_m_s": (0.001, 0.5),
     "scan.force_n": (0.5, 10.0), "scan.speed_mm_s": (0.5, 30.0), "publish.state_rate_hz": (1.0, 1000.0),
     "publish.image_rate_hz": (0.1, 60.0), "recording.flush_period_s": (0.05, 1.0), "scan.fan_l_adj_mm": (0.0, 30.0),
-    "control.ft_timeout_s": (0.001, 0.1), "fri.receive_timeout_s": (0.001, 10.0),
+    "control.ft_timeout_s": (0.001, 0.1), "fri.receive_timeout_s": (0.001, 10.0), "fri.realtime_priority": (0, 99),
 }
 
 
@@ -188,10 +194,22 @@ def config_from_dict(data: dict) -> Config:
                 raise ConfigError(str(exc) if str(exc).startswith("bus") else f"bus: {exc}") from None
         else:
             sections[name] = _section(name, hints[name], value)
-    cfg = Config(**sections)
+    return checked(Config(**sections))
+
+
+def checked(cfg: Config) -> Config:
+    """The checks that span keys (ConfigError naming the key); returns cfg."""
     c = cfg.control
     if any(lo >= hi for lo, hi in zip(c.workspace_min_m, c.workspace_max_m)):
         raise ConfigError("control.workspace_min_m: must be below workspace_max_m on every axis")
+    if cfg.sim.transport not in _CHOICES["sim.transport"]:
+        raise ConfigError(f"sim.transport: must be one of {list(_CHOICES['sim.transport'])}, got {cfg.sim.transport!r}")
+    if cfg.fri.busy_poll and cfg.fri.realtime_priority:
+        raise ConfigError("fri.busy_poll: a loop that never sleeps needs fri.realtime_priority = 0 (under SCHED_FIFO "
+                          "the kernel's real-time throttling stops it for 50 ms of every second)")
+    if cfg.sim.transport == "wire" and not cfg.sim.lockstep:
+        raise ConfigError("sim.lockstep: false (wall-clock simulation) needs sim.transport = \"inprocess\"; "
+                          "the wire-level session is lock-step only")
     return cfg
 
 

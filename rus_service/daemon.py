@@ -9,15 +9,23 @@ application loop (the same loop that publishes the heartbeat), STOPPING=1 on SIG
 running session is aborted (safe retract) and the logs are closed.
 
 Simulation (`--sim`): each session builds the simulated cell with the phantom of `[sim]` at a seeded
-random pose and drives it in lock-step, in-process, through the real control core (impedance, safety
-supervisor, torque guard). On a robot PC (`--config`), the runner is the real-time control process
-(`control.rt_process`) over FRI and the Net F/T driver.
+random pose and drives it in lock-step. With `[sim] transport = "wire"` (the default) the cell sits
+behind the FRI and Net F/T emulators and the real-time control process (`control.rt_process`) runs the
+real FRI client and Net F/T driver against them (`sim_backend.wire_session`); the session keeps them
+until the next session or shutdown, so that `estop.reset` still reaches the loop. With "inprocess" the
+control core (impedance, safety supervisor, torque guard) runs in this process, without the wire.
+
+Robot PC (`--config` without `--sim`): `start_devices` starts the real-time process (FRI client and
+Net F/T driver from the config) once, for the daemon's lifetime; each session drives it in real time
+with the V4L2 grabber (`hardware_session`), and keeps its runner until the next session or shutdown
+so that the loop holds where the session left the robot. Sessions there need operator corners.
 """
 from __future__ import annotations
 
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 import uuid
@@ -90,6 +98,9 @@ class Daemon:
         self.estop_sub = subscribe_estop(self.session, self.robot, self._on_estop)
         self.rpc = RpcServer(self.session, self.robot, self._handlers())
         self.recorder = None
+        self.wire = None                # the last simulated session's wire (sim_backend.wire_session.WireSession)
+        self.rt = None                  # robot PC: the real-time process (control.rt_process.RTControlHandle)
+        self.hardware = None            # robot PC: the last session's hardware_session.HardwareSession
 
     # --- life cycle ---------------------------------------------------------------------------------
 
@@ -105,6 +116,16 @@ class Daemon:
             self.robot, endpoints, self.out_dir / "log", flush_period_s=rec.flush_period_s,
             rotation=RotationPolicy(max_bytes=int(rec.max_mb * 2**20), max_duration_s=rec.max_minutes * 60.0),
             user=rec.user or None, password=rec.password or None)
+
+    def start_devices(self) -> None:
+        """Robot PC: start the real-time control process (raises, naming the cause, if it cannot start)."""
+        if self.sim:
+            return
+        from rus_service.control.rt_process import RTControlHandle
+        from rus_service.hardware_session import rt_config_from
+
+        self.rt = RTControlHandle(rt_config_from(self.config))
+        self.event("info", "RT_STARTED", f"real-time process up, FRI client on {self.rt.fri_address}")
 
     def serve_forever(self) -> None:
         """The application loop: heartbeat + systemd watchdog until SIGTERM/SIGINT or `stop()`."""
@@ -128,6 +149,10 @@ class Daemon:
         self._tool_confirmed.set()
         if self.worker is not None:
             self.worker.join(timeout=60.0)
+        self._close_wire()
+        self._close_hardware()
+        if self.rt is not None:
+            self.rt.close()
         self.event("info", "DAEMON_STOPPED", "shut down")
         if self.recorder is not None:
             time.sleep(0.6)          # let the last messages reach the recorder before it closes
@@ -257,6 +282,14 @@ class Daemon:
                 self.sm.check_start()
             except InvalidTransition as exc:
                 raise InvalidState(str(exc)) from None
+            if not self.sim:
+                rt = self.rt.state()
+                if not rt.commanding:
+                    raise InvalidState(f"the robot is not commanding (FRI {rt.session_state.name}): start the FRI "
+                                       "application in TORQUE mode on the KUKA controller")
+                if params["corners_source"] != "operator":
+                    raise InvalidState("corners_source 'rgbd' needs an RGB-D camera with known extrinsics, which "
+                                       "this cell's config has none of: use 'operator' (corners.set)")
             corners = None
             if params["corners_source"] == "operator":
                 corners = np.asarray(params["corners_m"], dtype=float) if "corners_m" in params else self.corners
@@ -357,14 +390,56 @@ class Daemon:
             self.tool = tool
         return confirmed
 
+    def _close_wire(self) -> None:
+        wire, self.wire = self.wire, None
+        if wire is not None:
+            wire.close()
+
+    def _close_hardware(self) -> None:
+        hardware, self.hardware = self.hardware, None
+        if hardware is not None:
+            hardware.close()
+
+    def _hardware_session(self):
+        """(None, runner, devices) of a session on the real cell (see the module docstring)."""
+        from rus_service.hal.v4l2_grabber import V4L2Grabber
+        from rus_service.hardware_session import HardwareSession
+
+        self._close_hardware()
+        g = self.config.grabber
+        grabber = V4L2Grabber(g.device, width=g.width, height=g.height, pixel_format=g.pixel_format,
+                              buffer_count=g.buffers)
+        try:
+            grabber.open()
+        except Exception as exc:        # noqa: BLE001 - named in the fault
+            raise SessionFault(f"frame grabber {g.device}: {exc}") from None
+        try:
+            self.hardware = HardwareSession(self.rt, grabber, self.config)
+        except BaseException:
+            grabber.close()
+            raise
+        return None, self.hardware.runner, self.hardware.devices
+
+    def _sim_session(self, seed: int, random_pose: bool):
+        """(cell, runner, devices) of a new simulated session (see the module docstring)."""
+        sim = self.config.sim
+        if sim.transport == "inprocess":
+            from sim_backend.sim_session import build_sim_session
+
+            return build_sim_session(sim.phantom, seed, random_pose, realtime=not sim.lockstep)
+        from sim_backend.wire_session import build_wire_session
+
+        self._close_wire()
+        self.wire = build_wire_session(sim.phantom, seed, random_pose, fri_version=self.config.fri.version)
+        return self.wire.cell, self.wire.runner, self.wire.devices
+
     def _run_session(self, session_dir: Path, corners, lines: int, seed: int, random_pose: bool) -> None:
-        from sim_backend.sim_session import build_sim_session, session_metrics
+        from sim_backend.sim_session import session_metrics
 
         try:
             if self.template is None:
                 self.template = build_template_bundle(self.template_name)
-            cell, runner, devices = build_sim_session(self.config.sim.phantom, seed, random_pose,
-                                                      realtime=not self.config.sim.lockstep)
+            cell, runner, devices = self._sim_session(seed, random_pose) if self.sim else self._hardware_session()
             self.tool = "indenter"
             runner.recorders.append(self._record_cycle)
             options = SessionOptions(corners_base=corners, force_n=self.params["tactile_force_n"],
@@ -376,14 +451,18 @@ class Daemon:
             self.procedure = ScanProcedure(runner, devices, self.template, self.sm, options,
                                            classifier=load_shipped_classifier())
             result = self.procedure.run()
-            metrics = session_metrics(cell, self.template, result)
             from rus_service.report import truth_from_phantom, write_session_report
 
+            # metrics against the truth exist in simulation only
+            metrics = session_metrics(cell, self.template, result) if cell is not None else None
+            truth = truth_from_phantom(cell.phantom, self.template, result) if cell is not None else None
+
             final = "ABORTED" if self.sm.history[-1].previous == ScanState.ABORTING else self.sm.state.value
-            meta = {"robot": self.robot, "seed": seed, "phantom": self.config.sim.phantom, "random_pose": random_pose,
-                    "final_state": final, "reason": self.sm.history[-1].reason}
+            meta = {"robot": self.robot, "final_state": final, "reason": self.sm.history[-1].reason}
+            if cell is not None:
+                meta.update({"seed": seed, "phantom": self.config.sim.phantom, "random_pose": random_pose})
             self.report = write_session_report(session_dir, result, self.template, metrics=metrics, meta=meta,
-                                               truth=truth_from_phantom(cell.phantom, self.template, result))
+                                               truth=truth)
             self.report_dir = str(session_dir)
             ok = self.sm.state == ScanState.DONE
             self._progress.finish(self.sm.state.value, ok, time.monotonic(), message=self.sm.fault_reason or "")
@@ -407,6 +486,12 @@ def _image_frame(T_base_probe: np.ndarray, shape, spacing_m: float) -> list:
 
 def run_daemon(config: Config, out_dir: Path, sim: bool) -> int:
     daemon = Daemon(config, out_dir, sim)
+    try:
+        daemon.start_devices()
+    except (RuntimeError, ValueError) as exc:
+        print(f"rus daemon: cannot start the devices: {exc}", file=sys.stderr)
+        daemon.shutdown()
+        return 1
     daemon.start_recorder()
     signal.signal(signal.SIGTERM, lambda *_: daemon.stop())
     signal.signal(signal.SIGINT, lambda *_: daemon.stop())

@@ -1,7 +1,8 @@
 """`rus demo --out DIR`: the main job. A whole simulated scan session, as an operator would run it.
 
 It starts `rus daemon --sim` in its own process (phantom C at a random pose, the MCAP recorder beside
-it), joins the daemon's Zenoh session from an operator client, runs a session with live progress
+it; `transport` "inprocess" runs the control core in the daemon, "wire" the real-time process with the
+real drivers against the cell's emulators, about four times slower), joins the daemon's Zenoh session from an operator client, runs a session with live progress
 (the tool change confirmed automatically), and collects into DIR: `report.json`, `report.html` and
 its figures, the MCAP log (`DIR/log/*.mcap`), the daemon's own log. The daemon is stopped with
 SIGTERM at the end, which closes the log cleanly.
@@ -40,7 +41,8 @@ def connect_when_up(cfg, daemon: subprocess.Popen, timeout_s: float):
             time.sleep(0.5)
 
 
-def run_demo(out_dir: Path, seed: int = 0, robot: str = "iiwa", connect_timeout_s: float = 60.0) -> int:
+def run_demo(out_dir: Path, seed: int = 0, robot: str = "iiwa", connect_timeout_s: float = 60.0,
+             transport: str = "inprocess") -> int:
     from rich.console import Console
 
     from rus_service.operator_client import (SessionFailed, client_bus_config, disconnect, progress_display,
@@ -53,11 +55,12 @@ def run_demo(out_dir: Path, seed: int = 0, robot: str = "iiwa", connect_timeout_
     t0 = time.monotonic()
     log = open(out / "daemon.log", "w")
     daemon = subprocess.Popen([sys.executable, "-m", "rus_service.cli", "daemon", "--sim", "--phantom", "C",
-                               "--out", str(out), "--listen", endpoint, "--robot", robot],
+                               "--transport", transport, "--out", str(out), "--listen", endpoint, "--robot", robot],
                               stdout=log, stderr=subprocess.STDOUT)
     code = 1
     try:
-        console.print(f"[bold]rus demo[/bold]: daemon (simulation, phantom C) on {endpoint}, pid {daemon.pid}")
+        console.print(f"[bold]rus demo[/bold]: daemon (simulation, phantom C, {transport}) on {endpoint}, "
+                      f"pid {daemon.pid}")
         client = connect_when_up(client_bus_config(robot, [endpoint]), daemon, connect_timeout_s)
         try:
             params = session_start_params("rgbd", seed=seed, random_pose=True)

@@ -18,6 +18,7 @@ from rus_service import bus, bus_keys
 log = logging.getLogger(__name__)
 
 DEFAULT_TIMEOUT_S = 5.0
+ZENOH_TIMEOUT_REPLY = b"Timeout"     # the error reply zenoh's querier makes when a query times out
 
 
 class RpcError(Exception):
@@ -32,11 +33,15 @@ class RpcError(Exception):
 def request(session: zenoh.Session, key: str, payload: bytes, timeout_s: float) -> dict | None:
     """Send one query with `payload` to `key`; the first reply decoded as a JSON object, None if none came.
 
-    Raises RpcError("BAD_REPLY") if the first reply is a Zenoh error reply or not a JSON object.
+    Raises RpcError("BAD_REPLY") if the first reply is a Zenoh error reply or not a JSON object, and
+    RpcError("TIMEOUT") for the error reply Zenoh itself makes when the timeout passes without a reply.
     """
     for reply in session.get(key, payload=payload, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=timeout_s):
         if reply.ok is None:
-            raise RpcError("BAD_REPLY", f"error reply on {key}: {reply.err.payload.to_bytes()[:200]!r}")
+            error = reply.err.payload.to_bytes()
+            if error == ZENOH_TIMEOUT_REPLY:
+                raise RpcError("TIMEOUT", f"no reply on {key} within {timeout_s} s")
+            raise RpcError("BAD_REPLY", f"error reply on {key}: {error[:200]!r}")
         try:
             return bus.decode_json(reply.ok.payload.to_bytes())
         except ValueError as exc:

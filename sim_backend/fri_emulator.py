@@ -222,7 +222,7 @@ class FriEmulator:
     backend period; receive_multiplier: the client answers every n-th message (0 behaves like 1).
     commanding_wait_answers: valid answers in COMMANDING_WAIT before COMMANDING_ACTIVE.
     answer_timeout_s: lock-step, how long to wait for an answer before counting a miss.
-    answer_spin_fraction: real-time, the part of the period spent busy-waiting for the answer.
+    answer_spin_fraction: the part of the period spent busy-waiting for the answer (both timings).
     robot_epoch_unix_s: robot clock at backend time 0 (default: the current Unix time).
     """
 
@@ -566,14 +566,22 @@ class FriEmulator:
                 self._process_answer(datagram, time.monotonic_ns())
 
     def _collect_lockstep(self) -> None:
-        deadline_ns = time.monotonic_ns() + self._answer_timeout_ns
+        """Wait for this cycle's answer: busy-wait the first `answer_spin_fraction` of a period (a client on
+        loopback answers within it, and a sleeping thread may wait for a time slice on a loaded host before
+        it wakes), then sleep in select() until the answer timeout."""
+        now_ns = time.monotonic_ns()
+        deadline_ns = now_ns + self._answer_timeout_ns
+        spin_until_ns = now_ns + int(self._answer_spin_fraction * self._period_ns)
         while True:
             self._receive_waiting()
             if not self._answer_due_this_cycle():
                 return
-            remaining_ns = deadline_ns - time.monotonic_ns()
+            now_ns = time.monotonic_ns()
+            remaining_ns = deadline_ns - now_ns
             if remaining_ns <= 0:
                 return
+            if now_ns < spin_until_ns:
+                continue
             select.select([self._socket], [], [], remaining_ns * 1e-9)
 
     def _collect_realtime(self) -> None:

@@ -79,6 +79,9 @@ class SimSessionRunner(LockstepRunner):
         return np.array(self.cell.arm_snapshot().q)
 
     def tool_changed(self, tool: str) -> None:
+        """The control core of the new tool (ValueError while a trip is latched: a new core must not clear it)."""
+        if self.core.supervisor.tripped:
+            raise ValueError(f"the change to the {tool} is refused while a trip is latched")
         q = self.q()
         self.core = ControlCore(RobotModel(tool), q, limits=self.core.supervisor.limits)
         self.last = None
@@ -86,13 +89,18 @@ class SimSessionRunner(LockstepRunner):
         self.bias_ft()
 
 
-def build_sim_session(phantom="C", seed: int = 0, random_phantom_pose: bool = True, delay_cycles: int = 1,
-                      realtime: bool = False):
-    """The cell (phantom at a seeded random pose), the lock-step runner with a biased F/T, the devices."""
+def build_sim_cell(phantom="C", seed: int = 0, random_phantom_pose: bool = True, delay_cycles: int = 1) -> SimCell:
+    """The cell with a phantom (a preset name or a PhantomSpec) at a seeded random pose on the table."""
     spec = load_phantom_spec(phantom) if not hasattr(phantom, "rib_pitch_m") else phantom
     rng = np.random.default_rng(seed)
     T_base_phantom = random_pose(spec, rng) if random_phantom_pose else None
-    cell = SimCell(CellConfig(phantom=spec, seed=seed, delay_cycles=delay_cycles, T_base_phantom=T_base_phantom))
+    return SimCell(CellConfig(phantom=spec, seed=seed, delay_cycles=delay_cycles, T_base_phantom=T_base_phantom))
+
+
+def build_sim_session(phantom="C", seed: int = 0, random_phantom_pose: bool = True, delay_cycles: int = 1,
+                      realtime: bool = False):
+    """The cell (phantom at a seeded random pose), the lock-step runner with a biased F/T, the devices."""
+    cell = build_sim_cell(phantom, seed, random_phantom_pose, delay_cycles)
     q = np.array(cell.arm_snapshot().q)
     runner = SimSessionRunner(cell, ControlCore(RobotModel("indenter"), q), realtime=realtime)
     return cell, runner, SimDevices(cell)
@@ -113,20 +121,69 @@ def session_metrics(cell: SimCell, template: TemplateBundle, result: SessionResu
         out["path_hausdorff_mm"] = hausdorff(est, true) * 1e3
         out["path_paired_mm"] = paired_error(est, true).mean_m * 1e3
     if result.target_points_base is not None and len(result.target_points_base):
-        truth = phantom.to_base(phantom.target_surface_points(0.5e-3))
+        truth_phantom = phantom.target_surface_points(0.5e-3)
+        truth = phantom.to_base(truth_phantom)
         rec = result.target_points_base
-        # Only the part of the true surface the scan covered counts (the path's extent along it).
+        # Only the part of the true surface the scan covered counts (the path's extent along it) ...
         start, end = result.path_base
         d = (end - start) / np.linalg.norm(end - start)
         s_rec = (rec - start) @ d
         s_true = (truth - start) @ d
-        covered = truth[(s_true >= s_rec.min()) & (s_true <= s_rec.max())]
-        out["target_mnnd_mm"] = float(np.mean(_nn(rec, truth))) * 1e3
-        out["target_hausdorff_mm"] = hausdorff(rec, covered) * 1e3 if len(covered) else None
+        covered = (s_true >= s_rec.min()) & (s_true <= s_rec.max())
+        # ... and of that, what ultrasound can image at all: a straight beam from the skin, tilted in the
+        # scan plane by at most the fan motion's tilt, must reach it without crossing bone.
+        scan_dir_phantom = phantom.T_base_phantom[:3, :3].T @ d
+        imageable = imageable_from_skin(phantom, truth_phantom, scan_dir_phantom, np.radians(IMAGEABLE_TILT_DEG))
+        d_rec = _nn(rec, truth)
+        out["target_mnnd_mm"] = float(np.mean(d_rec)) * 1e3
+        seen = covered & imageable
+        out["target_hausdorff_mm"] = float(max(d_rec.max(), _nn(truth[seen], rec).max())) * 1e3 if seen.any() else None
+        out["target_hausdorff_covered_mm"] = hausdorff(rec, truth[covered]) * 1e3 if covered.any() else None
+        out["target_imageable_fraction"] = float(seen.sum() / max(covered.sum(), 1))
         out["target_points"] = int(len(rec))
     out["fan_motions"] = len(result.fan_motions)
     out["frames"] = len(result.frames)
     return out
+
+
+IMAGEABLE_TILT_DEG = 30.0   # Eq. 5 with L_adj = 10 mm: 26.6 deg at the target's 20 mm depth, 30 deg at its top
+
+
+def imageable_from_skin(phantom, points_phantom: np.ndarray, scan_dir_phantom: np.ndarray, tilt_max_rad: float,
+                        n_tilts: int = 31, step_m: float = 0.5e-3, reach_m: float = 0.04) -> np.ndarray:
+    """(N,) bool: which phantom-frame points (N, 3; m) a B-mode beam can reach from the skin.
+
+    A point is imageable when, for some tilt a in [-tilt_max_rad, tilt_max_rad] of the beam from the
+    phantom's vertical towards scan_dir_phantom (the plane a linear probe's fan motion tilts in), the
+    straight line from it up to the skin enters no bone (the rib or sternum slab under the bone top
+    surface, as the B-mode simulator shadows it). Sampled every step_m (less than the bone's
+    thickness) up to reach_m. Everything under a rib that no such beam reaches is in a shadow no
+    probe pose of the method can avoid.
+    """
+    p = np.asarray(points_phantom, dtype=float)
+    d = np.array([scan_dir_phantom[0], scan_dir_phantom[1], 0.0])
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError("points_phantom: expected (N, 3)")
+    if not np.linalg.norm(d) > 0:
+        raise ValueError("scan_dir_phantom: must not be vertical")
+    if not 0 <= tilt_max_rad < np.pi / 2:
+        raise ValueError("tilt_max_rad: must be in [0, pi/2)")
+    d /= np.linalg.norm(d)
+    thickness = phantom.spec.rib_thickness_m
+    t = np.arange(step_m, reach_m, step_m)
+    seen = np.zeros(len(p), dtype=bool)
+    for a in np.linspace(-tilt_max_rad, tilt_max_rad, n_tilts) if tilt_max_rad > 0 else [0.0]:
+        todo = np.flatnonzero(~seen)
+        if not len(todo):
+            break
+        u = np.array([np.sin(a) * d[0], np.sin(a) * d[1], np.cos(a)])
+        q = p[todo, None, :] + t[None, :, None] * u
+        x, y, z = q[..., 0], q[..., 1], q[..., 2]
+        top = phantom.bone_top_z(x, y)
+        with np.errstate(invalid="ignore"):
+            blocked = ((z <= top) & (z >= top - thickness) & (z < phantom.surface_z(x, y))).any(axis=1)
+        seen[todo[~blocked]] = True
+    return seen
 
 
 def _nn(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -16,6 +16,8 @@ def test_a_file_round_trip(tmp_path):
     cfg = load_config(path)
     assert cfg.bus.robot == "bench-1" and cfg.control.max_force_n == 8.0
     assert cfg.control.workspace_min_m == (0.3, -0.3, 0.05) and cfg.sim.seed == 4
+    assert cfg.sim.transport == "wire"
+    assert config_from_dict({"sim": {"lockstep": False, "transport": "inprocess"}}).sim.lockstep is False
 
 
 @pytest.mark.parametrize("data, field", [
@@ -27,6 +29,10 @@ def test_a_file_round_trip(tmp_path):
     ({"fri": {"port": 0}}, "fri.port"),
     ({"grabber": {"buffers": 8}}, "grabber.buffers"),
     ({"sim": {"random_pose": 1}}, "sim.random_pose"),
+    ({"sim": {"transport": "udp"}}, "sim.transport"),
+    ({"sim": {"lockstep": False}}, "sim.lockstep"),          # wall-clock simulation: in-process only
+    ({"fri": {"busy_poll": True}}, "fri.busy_poll"),         # spinning under SCHED_FIFO gets throttled
+    ({"fri": {"realtime_priority": 100}}, "fri.realtime_priority"),
     ({"control": {"workspace_min_m": [0.0, 0.0]}}, "control.workspace_min_m"),
     ({"control": {"workspace_min_m": [1.0, 0.0, 0.0]}}, "control.workspace_min_m"),
     ({"scan": {"corners_source": "camera"}}, "scan.corners_source"),
@@ -46,3 +52,16 @@ def test_missing_and_broken_files(tmp_path):
     bad.write_text("[bus\nrobot=")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)
+
+
+def test_the_robot_pcs_real_time_process_comes_from_the_config():
+    from rus_service.hardware_session import rt_config_from
+
+    cfg = config_from_dict({"fri": {"version": "1.16", "port": 30201, "busy_poll": True, "realtime_priority": 0},
+                            "ft": {"host": "10.0.0.3", "rdt_port": 49153}, "control": {"max_force_n": 8.0}})
+    rt = rt_config_from(cfg)
+    assert (rt.fri_version, rt.fri_port, rt.fri_busy_poll, rt.realtime_priority) == ("1.16", 30201, True, None)
+    assert (rt.ft_host, rt.ft_rdt_port, rt.limits.max_force_n, rt.robot_timeout_s) == ("10.0.0.3", 49153, 8.0, None)
+    assert rt_config_from(Config()).realtime_priority == 80
+    with pytest.raises(ValueError, match="ft.kind"):
+        rt_config_from(config_from_dict({"ft": {"kind": "serial"}}))

@@ -1,5 +1,11 @@
 """The daemon end to end: a real `rus daemon --sim` process, the operator client over Zenoh on loopback,
-the MCAP recorder, the report; and its RPC handlers under malformed input."""
+the MCAP recorder, the report; and its RPC handlers under malformed input.
+
+On the default transport, the wire, the daemon's sessions go through the real-time process with the real
+FRI client and Net F/T driver against the cell's emulators: here a sweep is paused, resumed and aborted that
+way, and a daemon is SIGKILLed mid-session. The whole sessions with metrics run the control core in-process
+(`--transport inprocess`, the same core without the wire), which is about five times faster: a whole
+session over the wire takes ~18 minutes on the 2-core machine, so it is opt-in (RUS_SLOW_TESTS=1)."""
 from __future__ import annotations
 
 import json
@@ -10,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
@@ -21,11 +28,29 @@ from rus_service.recording.logtools import log_info, log_recover
 from recording_samples import node_counts
 
 
-def start_daemon(out: Path, port: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "rus_service.cli", "daemon", "--sim", "--phantom", "C", "--out",
-                             str(out), "--listen", f"tcp/127.0.0.1:{port}"],
+def _raise_priority() -> None:
+    """The daemon's lock-step session hands every robot cycle to the real-time process and back (twice per
+    millisecond of robot time); on a CPU shared with the other test worker each hand-over would wait for a
+    time slice. A robot PC's daemon runs with a raised priority too (deploy/rus-daemon.service)."""
+    try:
+        os.nice(-10)
+    except PermissionError:
+        pass
+
+
+def start_daemon(out: Path, port: int, transport: str = "wire") -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rus_service.cli", "daemon", "--sim", "--transport", transport,
+                             "--phantom", "C", "--out", str(out), "--listen", f"tcp/127.0.0.1:{port}"],
                             stdout=open(out.parent / f"daemon_{port}.log", "w"), stderr=subprocess.STDOUT,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_raise_priority)
+
+
+def launch(tmp_path: Path, transport: str = "wire") -> tuple[Path, int, subprocess.Popen]:
+    """A daemon writing into tmp_path/run, listening on a free port: (out dir, port, process)."""
+    out = tmp_path / "run"
+    out.mkdir()
+    port = free_port()
+    return out, port, start_daemon(out, port, transport)
 
 
 def join(port: int, daemon: subprocess.Popen):
@@ -42,26 +67,97 @@ def wait_state(client, states, timeout_s=600.0) -> dict:
     raise TimeoutError(f"never reached {states}")
 
 
-@pytest.mark.timeout(1200)
-def test_whole_session_fault_and_recovery_through_the_daemon(tmp_path):
-    out = tmp_path / "run"
-    out.mkdir()
-    port = free_port()
-    daemon = start_daemon(out, port)
+def check_logs(out: Path) -> None:
+    """The recorder closed its files on SIGTERM: an independent reader agrees with ours."""
+    files = sorted((out / "log").glob("*.mcap"))
+    assert files
+    for f in files:
+        info = log_info(f)
+        assert info["summary_present"] and info["message_count"] > 0
+        node = node_counts(f)
+        assert "error" not in node, node
+        assert node["counts"] == {c["topic"]: c["count"] for c in info["channels"]}
+
+
+def whole_session_with_metrics(tmp_path, transport: str) -> None:
+    out, port, daemon = launch(tmp_path, transport)
     try:
         client = join(port, daemon)
-        # 1. A whole session from the client: DONE, with the report's metrics inside the planning targets.
+        # A whole session from the client: DONE, with the report's metrics inside the planning targets.
         events = []
         report = run_session(client, session_start_params("rgbd", seed=3, random_pose=True), confirm_tool=True,
-                             on_event=lambda kind, msg: events.append(kind))
+                             on_event=lambda kind, msg: events.append(kind), max_wait_s=1400.0)
         m = report["metrics"]
         assert m["registration_translation_mm"] <= 1.0 and m["registration_rotation_deg"] <= 0.3
         assert m["path_hausdorff_mm"] <= 1.5
         assert "state" in events and "progress" in events
         status = client.call("status")
         assert status["state"] == "DONE" and Path(status["report_dir"], "report.html").exists()
+        disconnect(client)
+    finally:
+        daemon.send_signal(signal.SIGTERM)
+        assert daemon.wait(timeout=120) == 0
+    log = (out.parent / f"daemon_{port}.log").read_text()
+    assert "Traceback" not in log
+    check_logs(out)
 
-        # 2. A second session, e-stopped while the probe scans: FAULT with the reason, the probe lifted off.
+
+@pytest.mark.timeout(900)
+def test_whole_session_through_the_daemon(tmp_path):
+    whole_session_with_metrics(tmp_path, "inprocess")
+
+
+@pytest.mark.skipif(not os.environ.get("RUS_SLOW_TESTS"), reason="a whole session over the wire takes ~18 min; "
+                                                                 "RUS_SLOW_TESTS=1 runs it")
+@pytest.mark.timeout(2400)
+def test_whole_session_through_the_daemon_and_the_wire(tmp_path):
+    whole_session_with_metrics(tmp_path, "wire")
+
+
+@pytest.mark.timeout(900)
+def test_pause_resume_and_abort_in_a_sweep_through_the_wire(tmp_path):
+    out, port, daemon = launch(tmp_path)
+    client = None
+    try:
+        client = join(port, daemon)
+        poses, forces = [], []
+        client.subscribe("tool_pose", lambda msg: poses.append((msg["t_s"], np.asarray(msg["T_base_tool"])[:3, 3])))
+        client.subscribe("wrench", lambda msg: forces.append(msg["wrench_tool"][2]))
+        client.call("session.start", session_start_params("rgbd", seed=6, random_pose=True))
+        wait_state(client, ("TACTILE_SWEEP",), timeout_s=300.0)
+        deadline = time.monotonic() + 300
+        while not (len(forces) > 300 and min(forces[-300:]) > 2.0):       # 3 s of robot time pressing: sweeping
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        assert client.call("session.pause")["state"] == "PAUSED"
+        time.sleep(2.0)                         # the tool catches up with the frozen target (it lags ~1 mm)
+        t_paused, p_paused = poses[-1]
+        time.sleep(2.0)
+        t_later, p_later = poses[-1]
+        assert t_later > t_paused + 0.5                                   # the loop runs on: it holds
+        assert np.linalg.norm(p_later - p_paused) < 0.3e-3 and forces[-1] > 2.0   # still, still pressing
+        assert client.call("session.resume")["state"] == "TACTILE_SWEEP"
+        time.sleep(3.0)
+        assert np.linalg.norm(poses[-1][1] - p_later) > 2e-3               # the line goes on from there
+        client.call("session.abort")
+        status = wait_state(client, ("IDLE",), timeout_s=120.0)
+        assert status["safety"]["tripped"] is False
+        time.sleep(1.0)
+        assert forces[-1] < 0.5, "after the abort the tool must not press"
+    finally:
+        if client is not None:
+            disconnect(client)                # an open session's threads would keep the test process alive
+        daemon.send_signal(signal.SIGTERM)
+        assert daemon.wait(timeout=120) == 0
+    assert "Traceback" not in (out.parent / f"daemon_{port}.log").read_text()
+
+
+@pytest.mark.timeout(1200)
+def test_estop_while_the_probe_scans_faults_retracts_and_resets(tmp_path):
+    out, port, daemon = launch(tmp_path, transport="inprocess")
+    try:
+        client = join(port, daemon)
+        # A session e-stopped while the probe scans: FAULT with the reason, the probe lifted off.
         wrenches = []
         client.subscribe("wrench", lambda msg: wrenches.append(msg["wrench_tool"][2]))
         client.call("session.start", session_start_params("rgbd", seed=4, random_pose=True))
@@ -87,23 +183,12 @@ def test_whole_session_fault_and_recovery_through_the_daemon(tmp_path):
     finally:
         daemon.send_signal(signal.SIGTERM)
         assert daemon.wait(timeout=120) == 0
-    # The recorder closed its files on SIGTERM: an independent reader agrees with ours.
-    files = sorted((out / "log").glob("*.mcap"))
-    assert files
-    for f in files:
-        info = log_info(f)
-        assert info["summary_present"] and info["message_count"] > 0
-        node = node_counts(f)
-        assert "error" not in node, node
-        assert node["counts"] == {c["topic"]: c["count"] for c in info["channels"]}
+    check_logs(out)
 
 
 @pytest.mark.timeout(600)
 def test_sigkill_mid_session_leaves_a_recoverable_log(tmp_path):
-    out = tmp_path / "run"
-    out.mkdir()
-    port = free_port()
-    daemon = start_daemon(out, port)
+    out, port, daemon = launch(tmp_path)
     try:
         client = join(port, daemon)
         client.call("session.start", session_start_params("rgbd", seed=5, random_pose=True))

@@ -209,11 +209,16 @@ def test_client_errors(served):
     robot.declare_queryable(bus_keys.rpc_key("rogue", "status"), lambda q: q.reply(q.key_expr, b'{"v": 1}'))
     rogue = RpcClient(session, "rogue")
     assert send_until(lambda: None, lambda: _code(rogue) == "BAD_REPLY")
+    # a queryable that is there but too slow: zenoh's own "Timeout" error reply is a TIMEOUT, not BAD_REPLY
+    held = []
+    robot.declare_queryable(bus_keys.rpc_key("stuck", "status"), held.append)
+    stuck = RpcClient(session, "stuck")
+    assert send_until(lambda: None, lambda: _code(stuck, timeout_s=0.3) == "TIMEOUT" and bool(held))
 
 
-def _code(client):
+def _code(client, timeout_s=0.5):
     try:
-        client.call("status", timeout_s=0.5)
+        client.call("status", timeout_s=timeout_s)
     except RpcError as exc:
         return exc.code
     return None

@@ -9,13 +9,14 @@ from __future__ import annotations
 import numpy as np
 
 from rus_service.control.core import ControlCore, CycleInput, CycleOutput
-from rus_service.control.motion import MotionObservation, Primitive
+from rus_service.control.runner import PrimitiveRunner
 
 
-class LockstepRunner:
+class LockstepRunner(PrimitiveRunner):
     def __init__(self, cell, core: ControlCore):
         self.cell = cell
         self.core = core
+        self.dt_s = cell.dt_s
         self._ft_seq = None
         self._ft_t_s = 0.0
         self.last: CycleOutput | None = None
@@ -24,12 +25,6 @@ class LockstepRunner:
     @property
     def t_s(self) -> float:
         return self.cell.arm_snapshot().t_s
-
-    def observation(self) -> MotionObservation:
-        out = self.last
-        if out is None:
-            out = self.cycle(self.core.controller.T_base_tool_d)
-        return MotionObservation(self.t_s, out.T_base_tool, out.wrench_tool)
 
     def cycle(self, T_base_tool_d: np.ndarray) -> CycleOutput:
         """Refresh the target (and heartbeat), run one control cycle, step the cell."""
@@ -48,17 +43,6 @@ class LockstepRunner:
             record(snap, out)
         return out
 
-    def run(self, primitive: Primitive, max_s: float) -> str:
-        """Run a primitive to its outcome; "tripped:<reason>" if the supervisor trips, "timeout" past max_s."""
-        t_end = self.t_s + max_s
-        while primitive.outcome is None:
-            if self.core.supervisor.tripped:
-                return f"tripped:{self.core.supervisor.trip.reason.value}"
-            if self.t_s >= t_end:
-                return "timeout"
-            self.cycle(primitive.update(self.observation()))
-        return primitive.outcome
-
     def bias_ft(self, duration_s: float = 0.2) -> None:
         """Hold still in free space and take the F/T bias from the mean of the readings (the noise of one
         sample would otherwise become a force offset)."""
@@ -69,8 +53,3 @@ class LockstepRunner:
         finally:
             self.recorders.pop()
         self.core.bias_ft(np.mean(readings, axis=0), self.cell.arm_snapshot().q)
-
-    def hold(self, duration_s: float) -> None:
-        T = self.core.controller.T_base_tool_d.copy()
-        for _ in range(int(round(duration_s / self.cell.dt_s))):
-            self.cycle(T)

@@ -12,10 +12,17 @@ allows (tried, granted or refused, reported; never fatal), then gc.collect + gc.
 for the loop.
 
 Watchdog: the loop ends with a named `Termination`: the application asked (REQUESTED), the parent
-process went away (PARENT_LOST), no FRI message for `robot_timeout_s` (ROBOT_SILENT), the robot
+process went away (PARENT_LOST), no FRI message for `robot_timeout_s` (ROBOT_SILENT; with
+`robot_timeout_s=None`, for a lock-step simulation whose robot only advances when the application
+steps it, a silent robot is waited for, checking the parent and shutdown every 0.1 s), the robot
 closed the session after commanding (SESSION_CLOSED), start-up failed (STARTUP_FAILED) or the cycle
 raised (LOOP_ERROR). Safety trips are not terminations: the core latches them, runs the safe stop and
 publishes the reason; the loop keeps holding the robot until reset or shutdown.
+
+The mounted tool is a command (`tool_code`): the loop holds models of both tools and rebuilds the control
+core for the new one at the current pose (refused while a trip is latched). An F/T bias request averages
+the next `BIAS_FT_SAMPLES` fresh F/T samples (one sample's noise would become a force offset); its
+`applied_bias_ft_seq` is published when the bias is in force.
 
 Once commanding has started, the control core runs on every message (its command is sent only in
 COMMANDING_*), so its watchdogs keep watching while the robot is not commanding: an overlay the robot
@@ -55,9 +62,12 @@ from rus_service.hal.ft import FTHealth
 RT_CHILD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 TRIP_REASON_CODES = tuple(TripReason)       # state record: index into this, -1 for none
 LOOPS = ("control", "reference")
+TOOLS = ("indenter", "probe")               # tool_code: index into this
+BIAS_FT_SAMPLES = 200                       # fresh F/T samples averaged for one bias
+SILENT_ROBOT_CHECK_S = 0.1                  # robot_timeout_s=None: parent / shutdown checks while waiting
 PARENT_CHECK_CYCLES = 100                   # getppid() every 100 cycles
 _APPLIED_FIELDS = tuple(("applied_" + name, name) for name in
-                        ("target_seq", "gains_seq", "reset_seq", "estop_seq", "bias_ft_seq"))
+                        ("target_seq", "gains_seq", "reset_seq", "estop_seq", "bias_ft_seq", "tool_seq"))
 REFERENCE_HOLD_STIFFNESS_NM_RAD = 5.0
 REFERENCE_HOLD_DAMPING_NMS_RAD = 1.0
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
@@ -79,7 +89,10 @@ class RTConfig:
 
     ft_host None: no F/T driver (the control core then trips ft_stale at its first cycle; the
     reference loop does not care). record_cycles: per-cycle timing kept in preallocated arrays and
-    returned at exit (0: none).
+    returned at exit (0: none). robot_timeout_s None: wait for a silent robot (see the module docstring).
+    lockstep: a simulated robot that steps only when the application asks (sim_backend.wire_session); the
+    state record is then published before the answer, so that a finished robot step implies a current
+    record (cycle_ns then ends at the publish instead of the send).
     """
 
     tool: str = "indenter"
@@ -92,17 +105,21 @@ class RTConfig:
     ft_http_port: int = 80
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     bias_ft_at_start: bool = True
-    robot_timeout_s: float = 0.5
+    robot_timeout_s: float | None = 0.5
     realtime_priority: int | None = 80      # SCHED_FIFO priority; None: do not ask
     cpu: int | None = -1                    # pin to this CPU; -1: the last allowed one; None: do not pin
     lock_memory: bool = True
     record_cycles: int = 0
+    lockstep: bool = False
+    fri_busy_poll: bool = False             # FriClient(busy_poll=...): an isolated core only (deploy/realtime-host.md)
 
     def __post_init__(self):
         if self.loop not in LOOPS:
             raise ValueError(f"loop must be one of {LOOPS}, got {self.loop!r}")
-        if not (math.isfinite(self.robot_timeout_s) and self.robot_timeout_s > 0):
-            raise ValueError(f"robot_timeout_s must be a positive number of seconds, got {self.robot_timeout_s!r}")
+        if self.robot_timeout_s is not None and not (math.isfinite(self.robot_timeout_s) and self.robot_timeout_s > 0):
+            raise ValueError(f"robot_timeout_s must be a positive number of seconds or None, got {self.robot_timeout_s!r}")
+        if self.tool not in TOOLS:
+            raise ValueError(f"tool must be one of {TOOLS}, got {self.tool!r}")
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
             raise ValueError(f"realtime_priority must be 1..99 or None, got {self.realtime_priority!r}")
         if not (isinstance(self.record_cycles, int) and self.record_cycles >= 0):
@@ -166,12 +183,14 @@ def _environment(values: dict[str, str]):
 class _Loop:
     """The hot loop of the child. One instance, one thread; buffers preallocated in __init__."""
 
-    def __init__(self, config: RTConfig, client: FriClient, ft, model: RobotModel | None,
+    def __init__(self, config: RTConfig, client: FriClient, ft, models: dict[str, RobotModel] | None,
                  commands: SharedRecord, state: SharedRecord, parent_pid: int):
         self.config = config
         self.client = client
         self.ft = ft
-        self.model = model
+        self.models = models
+        self.model = models[config.tool] if models is not None else None
+        self.tool_code = TOOLS.index(config.tool)
         self.commands = commands
         self.state = state
         self.parent_pid = parent_pid
@@ -186,7 +205,10 @@ class _Loop:
         self._ft_saturated = False
         self._ft_error = False
         self._seen = {name: 0.0 for name in ("target_seq", "gains_seq", "heartbeat_seq", "estop_seq",
-                                              "reset_seq", "bias_ft_seq")}
+                                              "reset_seq", "bias_ft_seq", "tool_seq")}
+        self._bias_requested = 0.0
+        self._bias_sum = np.zeros(6)
+        self._bias_count = -1                 # fresh F/T samples summed for the pending bias; -1: none pending
         self._shutdown_seen = 0.0
         self._q_hold: np.ndarray | None = None
         self._q_prev: np.ndarray | None = None
@@ -198,10 +220,22 @@ class _Loop:
         client = self.client
         self.commands.fetch()
         self._shutdown_seen = self.commands.fields["shutdown_seq"][0]
+        robot_timeout_s = self.config.robot_timeout_s
+        lockstep = self.config.lockstep
         while True:
-            sample = client.receive(timeout_s=self.config.robot_timeout_s)
+            sample = client.receive(timeout_s=SILENT_ROBOT_CHECK_S if robot_timeout_s is None else robot_timeout_s)
             if sample is None:
-                return Termination.ROBOT_SILENT, f"no FRI monitoring message for {self.config.robot_timeout_s} s"
+                if robot_timeout_s is not None:
+                    return Termination.ROBOT_SILENT, f"no FRI monitoring message for {robot_timeout_s} s"
+                if os.getppid() != self.parent_pid:
+                    return Termination.PARENT_LOST, f"parent {self.parent_pid} is gone"
+                try:
+                    self.commands.fetch(timeout_s=0.0)
+                except TornReadError:
+                    pass
+                if self.commands.fields["shutdown_seq"][0] != self._shutdown_seen:
+                    return Termination.REQUESTED, "shutdown requested by the application"
+                continue
             if self.cycle % PARENT_CHECK_CYCLES == 0 and os.getppid() != self.parent_pid:
                 return Termination.PARENT_LOST, f"parent {self.parent_pid} is gone"
             if self._t0_ns is None:
@@ -221,15 +255,16 @@ class _Loop:
                 start_ns = time.monotonic_ns()
                 tau = self._control(sample, t_s) if self.model is not None else self._reference(sample)
                 compute_ns = time.monotonic_ns() - start_ns
+            self._tau_sent[:] = tau if commanding else 0.0
+            if lockstep:       # the robot steps once it has the answer: the state record must be current by then
+                self._publish(sample, t_s, commanding, time.monotonic_ns() - sample.host_monotonic_ns, compute_ns)
             if commanding:
-                self._tau_sent[:] = tau
                 client.send(ArmCommand(joint_position_rad=sample.q_rad, joint_torque_nm=tau))
                 self._was_commanding = True
             else:
-                self._tau_sent[:] = 0.0
                 client.send(None)
-            cycle_ns = time.monotonic_ns() - sample.host_monotonic_ns
-            self._publish(sample, t_s, commanding, cycle_ns, compute_ns)
+            if not lockstep:
+                self._publish(sample, t_s, commanding, time.monotonic_ns() - sample.host_monotonic_ns, compute_ns)
             if self._was_commanding and sample.session_state == SessionState.IDLE:
                 return Termination.SESSION_CLOSED, "the robot closed the FRI session"
 
@@ -245,8 +280,12 @@ class _Loop:
         self._ft_t_s = t_s - max(receive_ns - sample.t_host_ns, 0) * 1e-9
         self._ft_saturated = sample.health is FTHealth.FAULT
         self._ft_error = sample.health is FTHealth.ERROR
+        if self._bias_count >= 0:
+            self._bias_sum += self._ft_wrench
+            self._bias_count += 1
 
     def _start_core(self, q: np.ndarray, t_s: float, dt_s: float) -> None:
+        """A control core for self.model holding the tool where it is (targets sent before are stale)."""
         core = ControlCore(self.model, q, dt_s=dt_s, limits=self.config.limits)
         if self.config.bias_ft_at_start and self._ft_sequence is not None:
             core.bias_ft(self._ft_wrench, q)
@@ -266,9 +305,24 @@ class _Loop:
         if c["estop_seq"][0] != seen["estop_seq"]:
             seen["estop_seq"] = c["estop_seq"][0]
             core.request_estop()
-        if c["bias_ft_seq"][0] != seen["bias_ft_seq"]:
-            seen["bias_ft_seq"] = c["bias_ft_seq"][0]
-            core.bias_ft(self._ft_wrench, q)
+        if c["tool_seq"][0] != seen["tool_seq"]:
+            seen["tool_seq"] = c["tool_seq"][0]
+            code = int(c["tool_code"][0])
+            if not 0 <= code < len(TOOLS) or core.supervisor.tripped:
+                self.state.fields["commands_refused"][0] += 1
+            elif code != self.tool_code:
+                self.tool_code = code
+                self.model = self.models[TOOLS[code]]
+                self._start_core(q, t_s, core.dt_s)
+                core = self.core
+        if c["bias_ft_seq"][0] != self._bias_requested:
+            self._bias_requested = c["bias_ft_seq"][0]
+            self._bias_sum[:] = 0.0
+            self._bias_count = 0
+        if self._bias_count >= BIAS_FT_SAMPLES:
+            core.bias_ft(self._bias_sum / self._bias_count, q)
+            seen["bias_ft_seq"] = self._bias_requested
+            self._bias_count = -1
         try:      # the handle validates; a record from another writer could still be bad
             if c["gains_seq"][0] != seen["gains_seq"]:
                 seen["gains_seq"] = c["gains_seq"][0]
@@ -287,9 +341,8 @@ class _Loop:
         if self.core is None:
             self._start_core(q, t_s, sample.send_period_s)
         self._apply_commands(q, t_s)
-        out = self.core.cycle(CycleInput(t_s, q, self._ft_wrench, self._ft_t_s, ft_saturated=self._ft_saturated,
-                                         ft_error=self._ft_error,
-                                         fri_quality_ok=sample.quality >= ConnectionQuality.GOOD))
+        out = self.core.cycle(CycleInput(t_s, q, self._ft_wrench, self._ft_t_s, self._ft_saturated, self._ft_error,
+                                         sample.quality >= ConnectionQuality.GOOD))   # positional: cheaper
         s = self.state.fields
         s["T_base_tool"][:] = out.T_base_tool
         s["v_base_tool"][:] = out.v_base_tool
@@ -312,10 +365,13 @@ class _Loop:
         self._last_receive_ns = sample.host_monotonic_ns
         s["cycle"][0] = self.cycle
         s["t_s"][0] = t_s
+        s["t0_robot_s"][0] = self._t0_ns * 1e-9
         s["session_state"][0] = sample.session_state
         s["fri_quality"][0] = sample.quality
         s["commanding"][0] = commanding
         s["q"][:] = sample.q_rad
+        s["tau_measured_nm"][:] = sample.tau_measured_nm
+        s["tool_code"][0] = self.tool_code
         s["tau_nm"][:] = self._tau_sent
         core = self.core
         if core is not None:
@@ -358,8 +414,9 @@ def _rt_child(config: RTConfig, command_name: str, state_name: str, parent_pid: 
     client = ft = None
     try:
         try:
-            model = RobotModel(config.tool) if config.loop == "control" else None
-            client = FriClient(config.fri_version, bind_host=config.fri_bind_host, port=config.fri_port)
+            models = {tool: RobotModel(tool) for tool in TOOLS} if config.loop == "control" else None
+            client = FriClient(config.fri_version, bind_host=config.fri_bind_host, port=config.fri_port,
+                               busy_poll=config.fri_busy_poll)
             if config.ft_host is not None:
                 from rus_service.hal.netft import NetFTSensor
                 ft = NetFTSensor(config.ft_host, rdt_port=config.ft_rdt_port, http_port=config.ft_http_port)
@@ -370,7 +427,7 @@ def _rt_child(config: RTConfig, command_name: str, state_name: str, parent_pid: 
             conn.send({"ok": False, "termination": Termination.STARTUP_FAILED.name.lower(), "detail": repr(error)})
             return
         conn.send({"ok": True, "fri_address": client.local_address, "granted": granted})
-        loop = _Loop(config, client, ft, model, commands, state, parent_pid)
+        loop = _Loop(config, client, ft, models, commands, state, parent_pid)
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -403,10 +460,13 @@ class RTState:
 
     cycle: int
     t_s: float
+    t0_robot_s: float          # the robot's clock at the loop's first message (t_s = robot clock - t0_robot_s)
     session_state: SessionState
     fri_quality: ConnectionQuality
     commanding: bool
     q: np.ndarray
+    tau_measured_nm: np.ndarray
+    tool: str                  # the tool the control core controls (TOOLS)
     T_base_tool: np.ndarray
     v_base_tool: np.ndarray
     wrench_tool: np.ndarray
@@ -417,6 +477,9 @@ class RTState:
     applied_target_seq: int
     applied_gains_seq: int
     applied_reset_seq: int
+    applied_estop_seq: int
+    applied_bias_ft_seq: int
+    applied_tool_seq: int
     reset_refused: int
     commands_refused: int
     cycle_us: float            # monitoring datagram read to command sent, last cycle
@@ -495,23 +558,38 @@ class RTControlHandle:
         c["gains_seq"][0] += 1
         self._commands.publish()
 
-    def _bump(self, name: str) -> None:
+    def _bump(self, name: str) -> int:
+        """One more request of this kind; returns its sequence number (the loop echoes it as applied_*)."""
         self._commands.fields[name][0] += 1
         self._commands.publish()
+        return int(self._commands.fields[name][0])
 
     def heartbeat(self) -> None:
         self._bump("heartbeat_seq")
 
-    def request_estop(self) -> None:
-        self._bump("estop_seq")
+    def request_estop(self) -> int:
+        return self._bump("estop_seq")
 
-    def reset(self) -> None:
+    def reset(self) -> int:
         """Ask for a reset after a trip; `state().reset_refused` counts refusals."""
-        self._bump("reset_seq")
+        return self._bump("reset_seq")
 
-    def bias_ft(self) -> None:
-        """Take the F/T bias from the current reading (tool in free space)."""
-        self._bump("bias_ft_seq")
+    def bias_ft(self) -> int:
+        """Take the F/T bias from the mean of the next BIAS_FT_SAMPLES fresh readings (tool still, in free
+        space). Returns the request's sequence number: in force once `state().applied_bias_ft_seq` reaches it."""
+        return self._bump("bias_ft_seq")
+
+    def set_tool(self, tool: str) -> int:
+        """The mounted tool changed: the loop rebuilds its control core for `tool` (one of TOOLS), holding the
+        new tool where it is. Returns the request's sequence number (`state().applied_tool_seq`); refused
+        (`commands_refused`) while a trip is latched."""
+        if tool not in TOOLS:
+            raise ValueError(f"tool must be one of {TOOLS}, got {tool!r}")
+        c = self._commands.fields
+        c["tool_code"][0] = TOOLS.index(tool)
+        c["tool_seq"][0] += 1
+        self._commands.publish()
+        return int(c["tool_seq"][0])
 
     # --- state --------------------------------------------------------------------------------------
 
@@ -520,14 +598,17 @@ class RTControlHandle:
         s = self._state.fields
         code = int(s["trip_reason"][0])
         return RTState(
-            cycle=int(s["cycle"][0]), t_s=float(s["t_s"][0]), session_state=SessionState(int(s["session_state"][0])),
+            cycle=int(s["cycle"][0]), t_s=float(s["t_s"][0]), t0_robot_s=float(s["t0_robot_s"][0]), session_state=SessionState(int(s["session_state"][0])),
             fri_quality=ConnectionQuality(int(s["fri_quality"][0])), commanding=bool(s["commanding"][0]),
-            q=s["q"].copy(), T_base_tool=s["T_base_tool"].copy(), v_base_tool=s["v_base_tool"].copy(),
+            q=s["q"].copy(), tau_measured_nm=s["tau_measured_nm"].copy(), tool=TOOLS[int(s["tool_code"][0])],
+            T_base_tool=s["T_base_tool"].copy(), v_base_tool=s["v_base_tool"].copy(),
             wrench_tool=s["wrench_tool"].copy(), tau_nm=s["tau_nm"].copy(),
             trip=TRIP_REASON_CODES[code] if code >= 0 and s["tripped"][0] else None,
             trip_t_s=float(s["trip_t_s"][0]), max_force_since_trip_n=float(s["max_force_since_trip_n"][0]),
             applied_target_seq=int(s["applied_target_seq"][0]), applied_gains_seq=int(s["applied_gains_seq"][0]),
-            applied_reset_seq=int(s["applied_reset_seq"][0]), reset_refused=int(s["reset_refused"][0]),
+            applied_reset_seq=int(s["applied_reset_seq"][0]), applied_estop_seq=int(s["applied_estop_seq"][0]),
+            applied_bias_ft_seq=int(s["applied_bias_ft_seq"][0]), applied_tool_seq=int(s["applied_tool_seq"][0]),
+            reset_refused=int(s["reset_refused"][0]),
             commands_refused=int(s["commands_refused"][0]),
             cycle_us=float(s["cycle_ns"][0]) * 1e-3, cycle_us_max=float(s["cycle_ns_max"][0]) * 1e-3,
             compute_us=float(s["compute_ns"][0]) * 1e-3,
@@ -586,6 +667,11 @@ class RTControlHandle:
     @property
     def alive(self) -> bool:
         return self._process.is_alive()
+
+    @property
+    def closed(self) -> bool:
+        """close() was called: the shared memory is released, no command can be sent."""
+        return self._commands is None
 
     def close(self, timeout_s: float = 5.0) -> dict:
         """Ask the loop to stop, wait for it, release the shared memory. Returns the loop's exit report

@@ -155,15 +155,20 @@ COMMAND_LAYOUT = ShmLayout((
     # request counters: the loop acts once per increment
     ("heartbeat_seq", (1,)), ("estop_seq", (1,)), ("reset_seq", (1,)), ("bias_ft_seq", (1,)),
     ("shutdown_seq", (1,)),
+    # the mounted tool (rt_process.TOOLS index); a change rebuilds the control core for that tool
+    ("tool_seq", (1,)), ("tool_code", (1,)),
 ))
 
 STATE_LAYOUT = ShmLayout((
     ("cycle", (1,)),                   # control cycles run (monitoring messages handled)
     ("t_s", (1,)),                     # robot time since the loop's first message, s
+    ("t0_robot_s", (1,)),              # the robot's clock (FRI timestamp) at that first message, s
     ("session_state", (1,)),           # FRI SessionState code
     ("fri_quality", (1,)),             # FRI ConnectionQuality code
     ("commanding", (1,)),              # 1 while the controller is producing torques
     ("q", (7,)),                       # measured joint positions, rad
+    ("tau_measured_nm", (7,)),         # measured joint torques (the robot's torque sensors), Nm
+    ("tool_code", (1,)),               # rt_process.TOOLS index of the tool the core controls
     ("T_base_tool", (4, 4)),           # measured tool pose, base frame
     ("v_base_tool", (6,)),             # tool twist, base axes (m/s, rad/s)
     ("wrench_tool", (6,)),             # compensated contact wrench the tool applies, tool frame (N, Nm)
@@ -173,7 +178,7 @@ STATE_LAYOUT = ShmLayout((
     ("trip_t_s", (1,)),                # robot time of the trip, s
     ("max_force_since_trip_n", (1,)),  # N
     ("applied_target_seq", (1,)), ("applied_gains_seq", (1,)), ("applied_reset_seq", (1,)),
-    ("applied_estop_seq", (1,)), ("applied_bias_ft_seq", (1,)),
+    ("applied_estop_seq", (1,)), ("applied_bias_ft_seq", (1,)), ("applied_tool_seq", (1,)),
     ("reset_refused", (1,)),           # resets refused because the tripping condition persisted
     ("commands_refused", (1,)),        # targets / gains in the command record that failed validation
     ("cycle_ns", (1,)),                # last cycle: monitoring datagram read to command sent, ns

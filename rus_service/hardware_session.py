@@ -1,0 +1,120 @@
+"""A scan session on the real cell: the real-time control process, the frame grabber, the tracked probe pose.
+
+The daemon on the robot PC (`rus daemon --config FILE`) starts the real-time process once
+(`rt_config_from`: FRI client and Net F/T driver from the config) and keeps it running; the KUKA
+controller's FRI application opens the session and starts the TORQUE overlay. Each scan session then
+drives it with an `RTRunner` in real time (with the keep-alive, so that the loop holds while the
+application computes or waits for the operator) and reads B-mode frames from the V4L2 grabber.
+
+Probe pose of a frame: the image stream lags the robot's tracking by `image_offset_s` (temporal
+calibration, `[scan] image_offset_s`; the seed paper measured 268 ms), so a frame received at host
+time t shows the probe where the robot tracked it at t - image_offset_s. `PoseHistory` keeps the
+tracked tool poses per control cycle against the host clock and the robot clock for that lookup.
+
+Corners: the cell has no RGB-D extrinsics in the config, so the tactile plan needs operator corners
+(`corners_source = "operator"`); `depth_points_base` says so.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+
+from rus_service.config import Config
+from rus_service.control.rt_process import RTConfig, RTControlHandle
+from rus_service.control.rt_runner import RTRunner
+from rus_service.control.safety import SafetyLimits
+from rus_service.hal.grabber import FrameGrabber, GrabberError
+from rus_service.procedure import SessionFault
+
+POSE_HISTORY_S = 2.0            # tracked poses kept (s of host time): well beyond any image latency
+FRAME_TIMEOUT_S = 0.2
+
+
+def safety_limits_from(config: Config) -> SafetyLimits:
+    """The supervisor's limits from `[control]` (SI units, as in the config)."""
+    c = config.control
+    return SafetyLimits(max_force_n=c.max_force_n, max_tool_speed_m_s=c.max_tool_speed_m_s,
+                        workspace_min_m=tuple(c.workspace_min_m), workspace_max_m=tuple(c.workspace_max_m),
+                        ft_timeout_s=c.ft_timeout_s, target_timeout_s=c.target_timeout_s,
+                        heartbeat_timeout_s=c.heartbeat_timeout_s, retract_speed_m_s=c.retract_speed_m_s,
+                        retract_distance_m=c.retract_distance_m)
+
+
+def rt_config_from(config: Config) -> RTConfig:
+    """The real-time process of the robot PC: FRI from `[fri]`, the Net F/T from `[ft]`, limits from `[control]`."""
+    if config.ft.kind != "netft":
+        raise ValueError(f"ft.kind: the real-time process reads a Net F/T over UDP, not {config.ft.kind!r}")
+    return RTConfig(tool="indenter", fri_version=config.fri.version, fri_bind_host=config.fri.bind_host,
+                    fri_port=config.fri.port, ft_host=config.ft.host, ft_rdt_port=config.ft.rdt_port,
+                    ft_http_port=config.ft.http_port, limits=safety_limits_from(config),
+                    robot_timeout_s=None, fri_busy_poll=config.fri.busy_poll,
+                    realtime_priority=config.fri.realtime_priority or None)
+
+
+class PoseHistory:
+    """Tracked tool poses per control cycle: (host monotonic s, robot s, T_base_tool); a runner recorder."""
+
+    def __init__(self, keep_s: float = POSE_HISTORY_S):
+        self._entries: deque = deque(maxlen=max(int(keep_s * 1000), 10))
+
+    def record(self, snapshot, out) -> None:
+        self._entries.append((time.monotonic(), snapshot.t_s, out.T_base_tool))
+
+    def at_host_time(self, t_host_s: float) -> tuple[float, np.ndarray]:
+        """(robot time s, T_base_tool) of the cycle nearest to host time t_host_s; GrabberError if none is near."""
+        if not self._entries:
+            raise GrabberError("no tracked pose yet: the control loop has not run")
+        host = np.fromiter((e[0] for e in self._entries), float, len(self._entries))
+        i = int(np.argmin(np.abs(host - t_host_s)))
+        if abs(host[i] - t_host_s) > 0.05:
+            raise GrabberError(f"no tracked pose within 50 ms of the frame (nearest {host[i] - t_host_s:+.3f} s)")
+        return self._entries[i][1], self._entries[i][2]
+
+
+class HardwareDevices:
+    """The procedure's devices on the real cell: B-mode frames from `grabber` with the tracked probe pose."""
+
+    def __init__(self, grabber: FrameGrabber, poses: PoseHistory, pixel_spacing_m: float, image_offset_s: float):
+        self.grabber = grabber
+        self.poses = poses
+        self.pixel_spacing_m = float(pixel_spacing_m)
+        self.image_offset_s = float(image_offset_s)
+
+    def bmode_frame(self):
+        """(sequence, robot time s, image, T_base_probe at the frame's time)."""
+        frame = self.grabber.read_latest(FRAME_TIMEOUT_S)
+        if frame is None:
+            raise GrabberError(f"no B-mode frame within {FRAME_TIMEOUT_S} s")
+        stamp_ns = frame.kernel_timestamp_ns if frame.kernel_timestamp_ns is not None else frame.host_receive_ns
+        t_s, T_base_probe = self.poses.at_host_time(stamp_ns * 1e-9 - self.image_offset_s)
+        return frame.sequence, t_s, frame.image, T_base_probe
+
+    def depth_points_base(self) -> np.ndarray:
+        raise SessionFault("no RGB-D camera with known extrinsics is configured: start with corners_source "
+                           "'operator' (corners.set)")
+
+    def change_tool(self, tool: str) -> None:
+        """The operator exchanges the tool by hand (confirmed through tool.confirm); nothing to drive here."""
+
+
+class HardwareSession:
+    """One session's runner and devices over the daemon's long-lived real-time process."""
+
+    def __init__(self, handle: RTControlHandle, grabber: FrameGrabber, config: Config):
+        st = handle.state()
+        if not st.commanding:
+            raise SessionFault(f"the robot is not commanding (FRI {st.session_state.name}): start the FRI "
+                               "application in TORQUE mode on the KUKA controller")
+        self.grabber = grabber
+        self.runner = RTRunner(handle, keep_alive=True)
+        self.poses = PoseHistory()
+        self.runner.recorders.append(self.poses.record)
+        self.devices = HardwareDevices(grabber, self.poses, config.grabber.pixel_spacing_mm * 1e-3,
+                                       config.scan.image_offset_s)
+
+    def close(self) -> None:
+        self.runner.close()
+        self.grabber.close()
+

@@ -1,0 +1,47 @@
+"""The daemon on the robot PC (`rus daemon --config`, no `--sim`): its real-time process comes up from the
+config, a session is refused with the reason while the robot is not commanding, and a device that cannot
+be reached stops the daemon at start-up with its name."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from bus_testnet import free_port
+from rus_service.config import Config
+from rus_service.daemon import Daemon, run_daemon
+from rus_service.hal.fri.enums import SessionState
+from rus_service.rpc import InvalidState
+from sim_backend.fake_ft import ManualFTBackend
+from sim_backend.netft_emulator import NetFTEmulator
+
+CORNERS = {"corners_source": "operator", "corners_m": np.zeros((4, 3)).tolist()}
+
+
+def robot_pc_config(ft_rdt_port: int, ft_http_port: int) -> Config:
+    cfg = Config()
+    return replace(cfg, bus=replace(cfg.bus, listen=(f"tcp/127.0.0.1:{free_port()}",)),
+                   recording=replace(cfg.recording, enabled=False),
+                   fri=replace(cfg.fri, bind_host="127.0.0.1", port=free_port()),
+                   ft=replace(cfg.ft, host="127.0.0.1", rdt_port=ft_rdt_port, http_port=ft_http_port))
+
+
+def test_a_session_waits_for_the_robot_to_command(tmp_path):
+    with NetFTEmulator(ManualFTBackend()) as netft:
+        daemon = Daemon(robot_pc_config(netft.udp_port, netft.http_port), tmp_path, sim=False)
+        try:
+            daemon.start_devices()
+            assert daemon.rt.alive and daemon.rt.state().session_state == SessionState.IDLE
+            with pytest.raises(InvalidState, match="not commanding"):
+                daemon._session_start(CORNERS)
+            assert daemon.status()["state"] == "IDLE" and daemon.session_count == 0
+            assert daemon.status()["simulation"] is False
+        finally:
+            daemon.shutdown()
+        assert daemon.rt.closed
+
+
+def test_an_unreachable_ft_sensor_stops_the_daemon_at_start_up(tmp_path, capsys):
+    port = free_port()                       # nothing listens there
+    assert run_daemon(robot_pc_config(port, port), tmp_path, sim=False) == 1
+    err = capsys.readouterr().err
+    assert "cannot start the devices" in err and "real-time process failed to start" in err
