@@ -127,19 +127,21 @@ class Daemon:
         self.rt = RTControlHandle(rt_config_from(self.config))
         self.event("info", "RT_STARTED", f"real-time process up, FRI client on {self.rt.fri_address}")
 
-    def serve_forever(self) -> None:
+    def serve_forever(self) -> bool:
         """The application loop: heartbeat + systemd watchdog until SIGTERM/SIGINT or `stop()`."""
         sd_notify("READY=1")
         self.event("info", "DAEMON_READY", f"serving robot {self.robot!r} ({'simulation' if self.sim else 'hardware'})")
         while not self._stop.wait(HEARTBEAT_PERIOD_S):
             self.heartbeat.beat(time.monotonic())
             sd_notify("WATCHDOG=1")
-        self.shutdown()
+        return self.shutdown()
 
     def stop(self) -> None:
         self._stop.set()
 
-    def shutdown(self) -> None:
+    def shutdown(self) -> bool:
+        """Abort a running session (safe retract), stop the devices and the recorder, close the bus.
+        False if the recorder had to be killed (its last file then needs `rus log recover`)."""
         sd_notify("STOPPING=1")
         if self.procedure is not None and self.sm.running and self.sm.state != ScanState.ABORTING:
             try:
@@ -154,11 +156,18 @@ class Daemon:
         if self.rt is not None:
             self.rt.close()
         self.event("info", "DAEMON_STOPPED", "shut down")
-        if self.recorder is not None:
-            time.sleep(0.6)          # let the last messages reach the recorder before it closes
-            self.recorder.stop()
-        self.rpc.close()
-        self.session.close()
+        clean = True
+        try:
+            if self.recorder is not None:
+                time.sleep(0.6)          # let the last messages reach the recorder before it closes
+                self.recorder.stop()
+        except RuntimeError as exc:      # killed by stop(): the file stays recoverable (rus log recover)
+            print(f"rus daemon: {exc}", file=sys.stderr)
+            clean = False
+        finally:                         # an open bus session would keep the process from exiting
+            self.rpc.close()
+            self.session.close()
+        return clean
 
     # --- publishing ---------------------------------------------------------------------------------
 
@@ -495,7 +504,6 @@ def run_daemon(config: Config, out_dir: Path, sim: bool) -> int:
     daemon.start_recorder()
     signal.signal(signal.SIGTERM, lambda *_: daemon.stop())
     signal.signal(signal.SIGINT, lambda *_: daemon.stop())
-    daemon.serve_forever()
-    return 0
+    return 0 if daemon.serve_forever() else 1
 
 

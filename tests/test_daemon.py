@@ -129,16 +129,21 @@ def test_pause_resume_and_abort_in_a_sweep_through_the_wire(tmp_path):
         while not (len(forces) > 300 and min(forces[-300:]) > 2.0):       # 3 s of robot time pressing: sweeping
             assert time.monotonic() < deadline
             time.sleep(0.2)
+        def speed_m_s(after):                   # tool speed over the poses since `after` (robot time)
+            t0, p0 = after
+            t1, p1 = poses[-1]
+            return np.linalg.norm(p1 - p0) / (t1 - t0)
+
         assert client.call("session.pause")["state"] == "PAUSED"
         time.sleep(2.0)                         # the tool catches up with the frozen target (it lags ~1 mm)
-        t_paused, p_paused = poses[-1]
+        paused = poses[-1]
         time.sleep(2.0)
-        t_later, p_later = poses[-1]
-        assert t_later > t_paused + 0.5                                   # the loop runs on: it holds
-        assert np.linalg.norm(p_later - p_paused) < 0.3e-3 and forces[-1] > 2.0   # still, still pressing
+        assert poses[-1][0] > paused[0] + 0.5                             # the loop runs on: it holds
+        assert speed_m_s(paused) < 0.5e-3 and forces[-1] > 2.0            # still (the sweep is 4.86 mm/s), pressing
         assert client.call("session.resume")["state"] == "TACTILE_SWEEP"
+        resumed = poses[-1]
         time.sleep(3.0)
-        assert np.linalg.norm(poses[-1][1] - p_later) > 2e-3               # the line goes on from there
+        assert speed_m_s(resumed) > 2.5e-3                                # the line goes on from there
         client.call("session.abort")
         status = wait_state(client, ("IDLE",), timeout_s=120.0)
         assert status["safety"]["tripped"] is False
