@@ -229,11 +229,7 @@ class _Loop:
                     return Termination.ROBOT_SILENT, f"no FRI monitoring message for {robot_timeout_s} s"
                 if os.getppid() != self.parent_pid:
                     return Termination.PARENT_LOST, f"parent {self.parent_pid} is gone"
-                try:
-                    self.commands.fetch(timeout_s=0.0)
-                except TornReadError:
-                    pass
-                if self.commands.fields["shutdown_seq"][0] != self._shutdown_seen:
+                if self._fetch_commands():
                     return Termination.REQUESTED, "shutdown requested by the application"
                 continue
             if self.cycle % PARENT_CHECK_CYCLES == 0 and os.getppid() != self.parent_pid:
@@ -242,11 +238,7 @@ class _Loop:
                 self._t0_ns = sample.robot_time_ns
             t_s = (sample.robot_time_ns - self._t0_ns) * 1e-9
             self._poll_ft(sample.host_monotonic_ns, t_s)
-            try:
-                self.commands.fetch(timeout_s=0.0)   # torn: the previous commands stay in force
-            except TornReadError:
-                pass
-            if self.commands.fields["shutdown_seq"][0] != self._shutdown_seen:
+            if self._fetch_commands():
                 return Termination.REQUESTED, "shutdown requested by the application"
             commanding = sample.session_state in COMMANDING_STATES
             compute_ns = 0
@@ -267,6 +259,14 @@ class _Loop:
                 self._publish(sample, t_s, commanding, time.monotonic_ns() - sample.host_monotonic_ns, compute_ns)
             if self._was_commanding and sample.session_state == SessionState.IDLE:
                 return Termination.SESSION_CLOSED, "the robot closed the FRI session"
+
+    def _fetch_commands(self) -> bool:
+        """Newest command record (torn: the previous commands stay in force); True if shutdown was asked."""
+        try:
+            self.commands.fetch(timeout_s=0.0)
+        except TornReadError:
+            pass
+        return self.commands.fields["shutdown_seq"][0] != self._shutdown_seen
 
     def _poll_ft(self, receive_ns: int, t_s: float) -> None:
         """Newest F/T sample; fresh only if the device counter advanced (a stalled device repeats it)."""

@@ -188,15 +188,19 @@ class RTRunner(PrimitiveRunner):
             self.core.controller.T_base_tool_d = T.copy()
             return self._next_cycle()
 
-    def advance_until(self, done: Callable[[RTState], bool], what: str) -> RTState:
-        """Run cycles (heartbeat only, the loop holds its target) until done(state); RTLoopEnded after
-        REQUEST_CYCLES."""
+    def advance_until(self, done: Callable[[RTState], bool], what: str,
+                      T_base_tool_d: np.ndarray | None = None) -> RTState:
+        """Run cycles until done(state): streaming T_base_tool_d, or with None a heartbeat only (the loop holds
+        its target); RTLoopEnded after REQUEST_CYCLES."""
         with self._lock:
             for _ in range(REQUEST_CYCLES):
                 if done(self.state):
                     return self.state
-                self.handle.heartbeat()
-                self._next_cycle()
+                if T_base_tool_d is None:
+                    self.handle.heartbeat()
+                    self._next_cycle()
+                else:
+                    self.cycle(T_base_tool_d)
             if done(self.state):
                 return self.state
             raise RTLoopEnded(f"the real-time process did not apply the {what} within {REQUEST_CYCLES} cycles")
@@ -227,13 +231,7 @@ class RTRunner(PrimitiveRunner):
         """Hold still while the loop averages fresh F/T samples for the bias (tool in free space).
         duration_s is what the loop's averaging takes (rt_process.BIAS_FT_SAMPLES at 1 kHz)."""
         seq = self.handle.bias_ft()
-        T = self.core.controller.T_base_tool_d
-        with self._lock:
-            for _ in range(REQUEST_CYCLES):
-                if self.state.applied_bias_ft_seq >= seq:
-                    return
-                self.cycle(T)
-        raise RTLoopEnded(f"the F/T bias was not applied within {REQUEST_CYCLES} cycles")
+        self.advance_until(lambda s: s.applied_bias_ft_seq >= seq, "F/T bias", self.core.controller.T_base_tool_d)
 
     def tool_changed(self, tool: str) -> None:
         """The tool was exchanged (in free space): the loop controls `tool` from now on, holding it where it
