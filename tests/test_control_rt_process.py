@@ -125,10 +125,12 @@ def test_follows_streamed_targets_publishes_consistent_state_and_stops_on_reques
 def test_stale_target_trip_is_published_and_reset_resumes(rig):
     rig.wait_commanding()
     st = rig.stream_for(0.2)
-    t_last = st.t_s
+    assert 0.0 <= st.target_age_s < 0.2
     st = rig.idle_for(0.4)
     assert st.trip == TripReason.TARGET_STALE
-    assert st.trip_t_s - t_last == pytest.approx(0.2, abs=0.01)
+    # robot time from the loop taking the last target to the trip (the application's own lag is not in it)
+    t_last_target = st.t_s - st.target_age_s
+    assert st.trip_t_s - t_last_target == pytest.approx(0.2, abs=0.0015)
     T_tripped = st.T_base_tool
     st = rig.idle_for(1.7)                                           # the safe stop retracts 30 mm
     assert -(st.T_base_tool[:3, 3] - T_tripped[:3, 3]) @ T_tripped[:3, 2] > 0.025

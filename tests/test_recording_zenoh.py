@@ -147,6 +147,40 @@ def test_run_recorder_stops_on_its_event_and_reports(bus, tmp_path):
     assert log_info(result["files"][0])["message_count"] == 2
 
 
+_SIGNAL_STORM = """
+import os, signal, sys, threading, time
+from rus_service.recording.recorder import run_recorder
+signal.signal(signal.SIGUSR1, lambda *_: None)
+stop = threading.Event()
+
+def storm():
+    for _ in range(1000):           # each one interrupts the recorder's timed wait in the main thread
+        os.kill(os.getpid(), signal.SIGUSR1)
+        time.sleep(0.001)
+    os.kill(os.getpid(), signal.SIGTERM)
+threading.Thread(target=storm, daemon=True).start()
+report = run_recorder("cell1", [sys.argv[1]], sys.argv[2], flush_period_s=0.1)
+print(report["flushes"])
+"""
+
+
+def test_signals_interrupting_the_recorders_wait_never_leave_it_deaf_to_sigterm(bus, tmp_path):
+    """Regression: with a SimpleQueue, one signal during its timed get could block the recorder for good."""
+    import subprocess
+    import sys
+
+    _, endpoint = bus
+    done = subprocess.run([sys.executable, "-c", _SIGNAL_STORM, endpoint, str(tmp_path)], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout.split()[-1]) >= 5, "it kept flushing through the signals"
+
+
+def test_a_recorder_that_reaches_no_peer_fails_to_start(tmp_path):
+    with pytest.raises(RuntimeError, match="not connected"):
+        RecorderProcess(ROBOT, [f"tcp/127.0.0.1:{free_port()}"], tmp_path, connect_timeout_s=1.0).start()
+
+
 def test_recorder_arguments_are_checked_before_anything_starts(tmp_path):
     with pytest.raises(ValueError, match="endpoints"):
         RecorderProcess(ROBOT, "tcp/127.0.0.1:7447", tmp_path)

@@ -245,11 +245,18 @@ def test_the_recorder_logs_in_and_records_from_the_deployed_daemon(cell_daemon, 
     rec = RecorderProcess(ROBOT, [cell_daemon["endpoint"]], tmp_path / "log", user="recorder",
                           password=PASSWORDS["recorder"]).start()
     pub = TopicPublisher(cell_daemon["session"], ROBOT, "events")
+    # start() returns once the recorder has a peer; its subscription reaches the daemon just after
+    probe = cell_daemon["session"].declare_publisher(bus_keys.topic_key(ROBOT, "events"))
+    assert wait_until(lambda: probe.matching_status.matching, timeout_s=20.0), "subscription never arrived"
+    probe.undeclare()
     for k in range(20):
         pub.publish({"t_s": float(k), "level": "info", "code": "TEST", "message": f"event {k}"})
-    import time
+    pub.close()
+    live = next((tmp_path / "log").glob("*.mcap"))
 
-    time.sleep(1.5)
+    def events_in_flushed_chunks() -> int:
+        return {c["topic"]: c["count"] for c in log_info(live)["channels"]}.get(bus_keys.topic_key(ROBOT, "events"), 0)
+    assert wait_until(lambda: events_in_flushed_chunks() == 20, timeout_s=20.0)
     report = rec.stop()
     assert report["received"].get("events", 0) == 20
     info = log_info(report["files"][0])

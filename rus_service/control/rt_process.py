@@ -391,6 +391,7 @@ class _Loop:
         if period_ns > 1.5e9 * sample.send_period_s:
             s["period_overruns"][0] += 1
         s["ft_age_s"][0] = t_s - self._ft_t_s if math.isfinite(self._ft_t_s) else -1.0
+        s["target_age_s"][0] = -1.0 if core is None or core.last_inputs is None else core.last_inputs.target_age_s
         self.state.publish()
         if compute_ns and self.recorded < len(self.timing):
             self.timing[self.recorded] = (period_ns, cycle_ns, compute_ns)
@@ -488,6 +489,7 @@ class RTState:
     period_us: float
     period_overruns: int
     ft_age_s: float
+    target_age_s: float        # robot time since the loop took the last target (-1 before the first cycle)
     termination: Termination
 
 
@@ -613,7 +615,7 @@ class RTControlHandle:
             cycle_us=float(s["cycle_ns"][0]) * 1e-3, cycle_us_max=float(s["cycle_ns_max"][0]) * 1e-3,
             compute_us=float(s["compute_ns"][0]) * 1e-3,
             period_us=float(s["period_ns"][0]) * 1e-3, period_overruns=int(s["period_overruns"][0]),
-            ft_age_s=float(s["ft_age_s"][0]), termination=Termination(int(s["termination"][0])))
+            ft_age_s=float(s["ft_age_s"][0]), target_age_s=float(s["target_age_s"][0]), termination=Termination(int(s["termination"][0])))
 
     @property
     def t_s(self) -> float:

@@ -187,5 +187,6 @@ STATE_LAYOUT = ShmLayout((
     ("period_ns", (1,)),               # last interval between monitoring messages, ns
     ("period_overruns", (1,)),         # intervals longer than 1.5 send periods
     ("ft_age_s", (1,)),                # age of the newest fresh F/T sample at the last cycle, s
+    ("target_age_s", (1,)),            # robot time since the loop took the application's last target, s; -1 none
     ("termination", (1,)),             # rt_process.Termination code, 0 while running
 ))

@@ -27,6 +27,7 @@ from rus_service import bus_keys
 from rus_service.recording.writer import DEFAULT_CHUNK_SIZE, RotationPolicy, SessionWriter
 
 DEFAULT_FLUSH_PERIOD_S = 0.5
+DEFAULT_CONNECT_TIMEOUT_S = 15.0
 MAX_FLUSH_PERIOD_S = 1.0
 _ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")
 _MAX_ERRORS_KEPT = 10
@@ -62,24 +63,41 @@ def zenoh_config(connect: Sequence[str], listen: Sequence[str] = (), user: str |
     return config
 
 
+def _wait_connected(session: zenoh.Session, endpoints: Sequence[str], timeout_s: float,
+                    stop: threading.Event) -> None:
+    """Wait until the session has a peer (the subscriptions then reach it with the link's first messages)."""
+    deadline = time.monotonic() + timeout_s
+    while not list(session.info.peers_zid()):
+        if stop.is_set():
+            return
+        if time.monotonic() > deadline:
+            raise ConnectionError(f"not connected to any of {list(endpoints)} within {timeout_s} s")
+        time.sleep(0.01)
+
+
 def run_recorder(robot: str, endpoints: Sequence[str], out_dir: str | Path, *, listen: Sequence[str] = (),
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S, rotation: RotationPolicy = RotationPolicy(),
                  chunk_size: int = DEFAULT_CHUNK_SIZE, prefix: str = "session",
                  stop: threading.Event | None = None, on_ready: Callable[[], None] | None = None,
-                 user: str | None = None, password: str | None = None) -> dict:
+                 user: str | None = None, password: str | None = None,
+                 connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S) -> dict:
     """Record every stream of `robot` into `out_dir` until SIGTERM/SIGINT (main thread) or `stop` is set.
 
     `endpoints` are the Zenoh locators to connect to, `listen` the ones to listen on. `on_ready` is
-    called once the subscriptions are declared. Returns the report: files written, MCAP messages per
-    MCAP topic (`counts`), samples `received` and `rejected` per key (relative to the robot's prefix,
-    e.g. "state/joints", "@estop"), the first rejection reasons (`errors`) and the number of flushes.
+    called once the subscriptions are declared and, if `endpoints` are given, the session has a peer
+    (ConnectionError after `connect_timeout_s` s otherwise: a recorder that reaches nothing records
+    nothing). Returns the report: files written, MCAP messages per MCAP topic (`counts`), samples
+    `received` and `rejected` per key (relative to the robot's prefix, e.g. "state/joints", "@estop"),
+    the first rejection reasons (`errors`) and the number of flushes.
     """
     robot = bus_keys.check_robot_name(robot)
     flush_period_s = _check_flush_period(flush_period_s)
     config = zenoh_config(endpoints, listen, user, password)
     writer = SessionWriter(out_dir, robot, prefix=prefix, chunk_size=chunk_size, rotation=rotation)
     stop = stop if stop is not None else threading.Event()
-    samples: queue.SimpleQueue = queue.SimpleQueue()
+    # queue.Queue, not SimpleQueue: on CPython 3.11 a signal (SIGTERM itself) that interrupts
+    # SimpleQueue.get(timeout=...) can leave it blocked for good, and the recorder deaf to SIGTERM.
+    samples: queue.Queue = queue.Queue()
 
     def on_sample(sample: zenoh.Sample) -> None:
         log_time_ns = time.time_ns()
@@ -107,10 +125,13 @@ def run_recorder(robot: str, endpoints: Sequence[str], out_dir: str | Path, *, l
             if len(errors) < _MAX_ERRORS_KEPT:
                 errors.append(str(error))
 
-    session = zenoh.open(config)
+    session = None
     try:
+        session = zenoh.open(config)
         subscribers = [session.declare_subscriber(bus_keys.all_streams(robot), on_sample),
                        session.declare_subscriber(bus_keys.estop_key(robot), on_sample)]
+        if endpoints:
+            _wait_connected(session, endpoints, connect_timeout_s, stop)
         if on_ready is not None:
             on_ready()
         next_flush = time.monotonic() + flush_period_s
@@ -132,7 +153,8 @@ def run_recorder(robot: str, endpoints: Sequence[str], out_dir: str | Path, *, l
                 break
     finally:
         summary = writer.close()
-        session.close()
+        if session is not None:
+            session.close()
         for signum, handler in previous_handlers.items():
             signal.signal(signum, handler)
     return {"robot": robot, **summary, "received": dict(received), "rejected": dict(rejected),
@@ -150,18 +172,19 @@ def _recorder_main(robot: str, endpoints: list[str], out_dir: str, options: dict
 
 
 class RecorderProcess:
-    """`run_recorder` in a spawned process; `start()` waits until it subscribes, `stop()` returns its report."""
+    """`run_recorder` in a spawned process; `start()` waits until it is subscribed and connected, `stop()`
+    returns its report."""
 
     def __init__(self, robot: str, endpoints: Sequence[str], out_dir: str | Path, *, listen: Sequence[str] = (),
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S, rotation: RotationPolicy = RotationPolicy(),
                  chunk_size: int = DEFAULT_CHUNK_SIZE, prefix: str = "session", user: str | None = None,
-                 password: str | None = None) -> None:
+                 password: str | None = None, connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S) -> None:
         bus_keys.check_robot_name(robot)
         _check_endpoints(endpoints, "endpoints")
         _check_endpoints(listen, "listen")
         options = {"listen": list(listen), "flush_period_s": _check_flush_period(flush_period_s),
                    "rotation": rotation, "chunk_size": chunk_size, "prefix": prefix, "user": user,
-                   "password": password}
+                   "password": password, "connect_timeout_s": float(connect_timeout_s)}
         context = multiprocessing.get_context("spawn")
         self._ready = context.Event()
         self._reports, child_end = context.Pipe(duplex=False)
