@@ -158,6 +158,12 @@ def cmd_daemon(args) -> int:
         except ConfigError as exc:
             print(f"rus daemon: config error: {exc}", file=sys.stderr)
             return 2
+    if args.rt_busy_poll:
+        if not args.sim or config.sim.transport != "wire":
+            print("rus daemon: --rt-busy-poll is for a simulation over the wire (--sim, [sim] transport = \"wire\")",
+                  file=sys.stderr)
+            return 2
+        config = replace(config, sim=replace(config.sim, rt_busy_poll=True))
     out = Path(args.out or config.recording.out_dir)
     return run_daemon(config, out, sim=args.sim)
 
@@ -165,7 +171,10 @@ def cmd_daemon(args) -> int:
 def cmd_demo(args) -> int:
     from rus_service.demo import run_demo
 
-    return run_demo(Path(args.out), seed=args.seed, transport=args.transport)
+    if args.rt_busy_poll and args.transport != "wire":
+        print("rus demo: --rt-busy-poll needs --transport wire", file=sys.stderr)
+        return 2
+    return run_demo(Path(args.out), seed=args.seed, transport=args.transport, rt_busy_poll=args.rt_busy_poll)
 
 
 GROUPS = {
@@ -194,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transport", choices=("wire", "inprocess"), default="inprocess",
                    help="inprocess (default): the control core in the daemon, ~4 min; wire: the real-time process "
                         "with the real FRI and Net F/T drivers against the emulators, ~18 min on 2 cores")
+    p.add_argument("--rt-busy-poll", action="store_true", help="wire: [sim] rt_busy_poll (~13 min on 2 cores)")
     p.set_defaults(func=cmd_demo)
     register_client(sub)
     register_perception(groups)
@@ -205,6 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", help="robot name (override the config)")
     p.add_argument("--phantom", help="simulation: phantom preset or spec (override the config)")
     p.add_argument("--transport", choices=("wire", "inprocess"), help="simulation: [sim] transport (override the config)")
+    p.add_argument("--rt-busy-poll", action="store_true",
+                   help="simulation over the wire: the real-time process spins on its socket ([sim] rt_busy_poll)")
     p.set_defaults(func=cmd_daemon)
     p = sub.add_parser("record", help="record a robot's Zenoh streams to MCAP (runs until SIGTERM)")
     p.add_argument("--robot", required=True)

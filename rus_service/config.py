@@ -101,6 +101,9 @@ class SimSection:
     # "wire": the real-time control process with the real FRI client and Net F/T driver against the cell's
     # wire-level emulators (lock-step); "inprocess": the control core in the daemon, no wire (faster)
     transport: str = "wire"
+    # wire: the real-time process spins on its FRI socket instead of sleeping between robot cycles, which saves
+    # a wake-up per lock-step cycle but takes a core for the session (sim_backend.wire_session.WireSession)
+    rt_busy_poll: bool = False
 
 
 @dataclass(frozen=True)

@@ -439,7 +439,8 @@ class Daemon:
         from sim_backend.wire_session import build_wire_session
 
         self._close_wire()
-        self.wire = build_wire_session(sim.phantom, seed, random_pose, fri_version=self.config.fri.version)
+        self.wire = build_wire_session(sim.phantom, seed, random_pose, fri_version=self.config.fri.version,
+                                       busy_poll=sim.rt_busy_poll)
         return self.wire.cell, self.wire.runner, self.wire.devices
 
     def _run_session(self, session_dir: Path, corners, lines: int, seed: int, random_pose: bool) -> None:

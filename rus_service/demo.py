@@ -42,7 +42,7 @@ def connect_when_up(cfg, daemon: subprocess.Popen, timeout_s: float):
 
 
 def run_demo(out_dir: Path, seed: int = 0, robot: str = "iiwa", connect_timeout_s: float = 60.0,
-             transport: str = "inprocess") -> int:
+             transport: str = "inprocess", rt_busy_poll: bool = False) -> int:
     from rich.console import Console
 
     from rus_service.operator_client import (SessionFailed, client_bus_config, disconnect, progress_display,
@@ -55,7 +55,8 @@ def run_demo(out_dir: Path, seed: int = 0, robot: str = "iiwa", connect_timeout_
     t0 = time.monotonic()
     log = open(out / "daemon.log", "w")
     daemon = subprocess.Popen([sys.executable, "-m", "rus_service.cli", "daemon", "--sim", "--phantom", "C",
-                               "--transport", transport, "--out", str(out), "--listen", endpoint, "--robot", robot],
+                               "--transport", transport, "--out", str(out), "--listen", endpoint, "--robot", robot,
+                               *(["--rt-busy-poll"] if rt_busy_poll else [])],
                               stdout=log, stderr=subprocess.STDOUT)
     code = 1
     try:

@@ -72,9 +72,16 @@ class SimWireRobot:
 
 
 class WireSession:
-    """A cell, its wire-level emulators, the real-time process and the runner over it; close() ends all."""
+    """A cell, its wire-level emulators, the real-time process and the runner over it; close() ends all.
 
-    def __init__(self, cell, limits: SafetyLimits | None = None, fri_version: str = "2.7"):
+    busy_poll: the real-time process spins on its FRI socket between robot cycles instead of sleeping in
+    poll(). Each lock-step cycle hands over twice (robot to loop, loop to robot); a sleeping loop pays a
+    wake-up on a cold core for the first, so spinning makes a cycle 2-3x cheaper on a host with a core to
+    spare, and costs a core while the session runs. At SCHED_FIFO the kernel's real-time throttling still
+    leaves other work 5 % of that core.
+    """
+
+    def __init__(self, cell, limits: SafetyLimits | None = None, fri_version: str = "2.7", busy_poll: bool = False):
         self.cell = cell
         self.robot = SimWireRobot(cell, fri_version)
         self.handle: RTControlHandle | None = None
@@ -82,7 +89,8 @@ class WireSession:
             self.handle = RTControlHandle(RTConfig(
                 tool="indenter", fri_version=fri_version, ft_rdt_port=self.robot.netft.udp_port,
                 ft_http_port=self.robot.netft.http_port, limits=limits or SafetyLimits(), robot_timeout_s=None,
-                realtime_priority=WIRE_RT_PRIORITY, cpu=-1, lock_memory=False, lockstep=True))
+                realtime_priority=WIRE_RT_PRIORITY, cpu=-1, lock_memory=False, lockstep=True,
+                fri_busy_poll=busy_poll))
             self.robot.connect(self.handle.fri_address)
             self.robot.bring_up(self.handle)
             # the loop's clock starts at its first FRI message; the robot's (= the cell's, the devices') clock
@@ -102,7 +110,9 @@ class WireSession:
 
 
 def build_wire_session(phantom="C", seed: int = 0, random_phantom_pose: bool = True,
-                       limits: SafetyLimits | None = None, fri_version: str = "2.7") -> WireSession:
-    """The cell (phantom at a seeded random pose) with the real-time process on the wire, commanding."""
-    return WireSession(build_sim_cell(phantom, seed, random_phantom_pose), limits, fri_version)
+                       limits: SafetyLimits | None = None, fri_version: str = "2.7",
+                       busy_poll: bool = False) -> WireSession:
+    """The cell (phantom at a seeded random pose) with the real-time process on the wire, commanding.
+    busy_poll: the real-time process spins on its FRI socket (see `WireSession`)."""
+    return WireSession(build_sim_cell(phantom, seed, random_phantom_pose), limits, fri_version, busy_poll)
 

@@ -30,6 +30,7 @@ def test_a_file_round_trip(tmp_path):
     ({"grabber": {"buffers": 8}}, "grabber.buffers"),
     ({"sim": {"random_pose": 1}}, "sim.random_pose"),
     ({"sim": {"transport": "udp"}}, "sim.transport"),
+    ({"sim": {"rt_busy_poll": "yes"}}, "sim.rt_busy_poll"),
     ({"sim": {"lockstep": False}}, "sim.lockstep"),          # wall-clock simulation: in-process only
     ({"fri": {"busy_poll": True}}, "fri.busy_poll"),         # spinning under SCHED_FIFO gets throttled
     ({"fri": {"realtime_priority": 100}}, "fri.realtime_priority"),
@@ -65,3 +66,16 @@ def test_the_robot_pcs_real_time_process_comes_from_the_config():
     assert rt_config_from(Config()).realtime_priority == 80
     with pytest.raises(ValueError, match="ft.kind"):
         rt_config_from(config_from_dict({"ft": {"kind": "serial"}}))
+
+
+@pytest.mark.parametrize("argv", [["demo", "--out", "unused", "--rt-busy-poll"],
+                                  ["daemon", "--sim", "--transport", "inprocess", "--rt-busy-poll"],
+                                  ["daemon", "--config", "robot-pc.toml", "--rt-busy-poll"]])
+def test_busy_polling_outside_a_wire_simulation_is_refused_before_anything_starts(argv, tmp_path, monkeypatch, capsys):
+    from rus_service.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "robot-pc.toml").write_text("")
+    assert main(argv) == 2
+    assert "--rt-busy-poll" in capsys.readouterr().err
+    assert [p.name for p in tmp_path.iterdir()] == ["robot-pc.toml"]

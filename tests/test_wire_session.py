@@ -70,6 +70,19 @@ def test_the_wire_changes_nothing_and_keeps_one_clock(wire):
     np.testing.assert_allclose(runner.core.model.T_base_frame(st.q, "tool"), st.T_base_tool, atol=1e-12)
 
 
+def test_a_busy_polling_loop_computes_the_same_session():
+    """[sim] rt_busy_poll only changes how the loop waits for the robot: lock-step, the trajectory is the same."""
+    busy = build_wire_session("A", seed=0, random_phantom_pose=False, busy_poll=True)
+    try:
+        assert busy.handle.config.fri_busy_poll
+        positions = _move_and_hold(busy.runner)
+        assert busy.runner.state.commanding and busy.runner.state.trip is None
+    finally:
+        busy.close()
+    _, in_process, _ = build_sim_session("A", 0, random_phantom_pose=False)
+    np.testing.assert_allclose(positions, _move_and_hold(in_process), atol=1e-9)
+
+
 def test_contact_tool_change_trip_and_reset_over_the_wire(wire_above_phantom):
     wire = wire_above_phantom
     runner, cell = wire.runner, wire.cell

@@ -111,7 +111,7 @@ class RTConfig:
     lock_memory: bool = True
     record_cycles: int = 0
     lockstep: bool = False
-    fri_busy_poll: bool = False             # FriClient(busy_poll=...): an isolated core only (deploy/realtime-host.md)
+    fri_busy_poll: bool = False             # FriClient(busy_poll=...): robot PC on an isolated core only (deploy/realtime-host.md)
 
     def __post_init__(self):
         if self.loop not in LOOPS:
