@@ -13,6 +13,8 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from rus_service.bus import BusConfig
 
 
@@ -106,6 +108,22 @@ class SimSection:
     rt_busy_poll: bool = False
 
 
+Row4 = tuple[float, float, float, float]
+_UNSET_POSE: tuple[Row4, Row4, Row4, Row4] = ((0.0,) * 4,) * 4
+
+
+@dataclass(frozen=True)
+class RgbdSection:
+    """The RGB-D camera above the cell, for automatic corners (scan.corners_source = "rgbd") on the robot PC."""
+
+    kind: str = "none"                      # "none" or "azure_kinect" (pyk4a, the optional extra)
+    device_id: int = 0                      # SDK device index
+    depth_mode: str = "NFOV_UNBINNED"       # an Azure Kinect depth mode (rus_service.hal.kinect.DEPTH_MODES)
+    # the depth camera's pose in the robot base frame (4x4 rows, m), from the hand-eye calibration; required
+    # with a camera
+    T_base_camera: tuple[Row4, Row4, Row4, Row4] = _UNSET_POSE
+
+
 @dataclass(frozen=True)
 class Config:
     bus: BusConfig = field(default_factory=BusConfig)     # [bus]: rus_service.bus.BusConfig (robot name, endpoints, auth, TLS)
@@ -117,12 +135,15 @@ class Config:
     scan: ScanSection = field(default_factory=ScanSection)
     recording: RecordingSection = field(default_factory=RecordingSection)
     sim: SimSection = field(default_factory=SimSection)
+    rgbd: RgbdSection = field(default_factory=RgbdSection)
 
 
 _CHOICES = {
     "fri.version": ("1.11", "1.14", "1.15", "1.16", "2.5", "2.7"),
     "ft.kind": ("netft", "serial"), "ft.mode": ("realtime", "buffered"),
     "grabber.pixel_format": ("YUYV", "NV12", "BGR3", "RGB3", "GREY"), "scan.corners_source": ("rgbd", "operator"),
+    "rgbd.kind": ("none", "azure_kinect"),
+    "rgbd.depth_mode": ("NFOV_2X2BINNED", "NFOV_UNBINNED", "WFOV_2X2BINNED", "WFOV_UNBINNED"),
     "sim.transport": ("wire", "inprocess"),
 }
 _RANGES = {
@@ -213,7 +234,23 @@ def checked(cfg: Config) -> Config:
     if cfg.sim.transport == "wire" and not cfg.sim.lockstep:
         raise ConfigError("sim.lockstep: false (wall-clock simulation) needs sim.transport = \"inprocess\"; "
                           "the wire-level session is lock-step only")
+    if cfg.rgbd.kind != "none":
+        problem = _rigid_transform_problem(cfg.rgbd.T_base_camera)
+        if problem:
+            raise ConfigError(f"rgbd.T_base_camera: {problem} (the camera's pose in the base frame, 4x4 rows, m, "
+                              f"required with rgbd.kind = {cfg.rgbd.kind!r})")
     return cfg
+
+
+def _rigid_transform_problem(T_rows: tuple[Row4, Row4, Row4, Row4]) -> str | None:
+    """Why T (4x4 rows) is not a rigid transform, or None."""
+    T = np.asarray(T_rows, dtype=float)
+    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0)):
+        return f"the last row must be [0, 0, 0, 1], got {T[3].tolist()}"
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        return "the rotation part must be orthonormal and right-handed"
+    return None
 
 
 def load_config(path: str | Path) -> Config:

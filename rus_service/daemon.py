@@ -296,9 +296,9 @@ class Daemon:
                 if not rt.commanding:
                     raise InvalidState(f"the robot is not commanding (FRI {rt.session_state.name}): start the FRI "
                                        "application in TORQUE mode on the KUKA controller")
-                if params["corners_source"] != "operator":
+                if params["corners_source"] != "operator" and self.config.rgbd.kind == "none":
                     raise InvalidState("corners_source 'rgbd' needs an RGB-D camera with known extrinsics, which "
-                                       "this cell's config has none of: use 'operator' (corners.set)")
+                                       "this cell's config has none of ([rgbd]): use 'operator' (corners.set)")
             corners = None
             if params["corners_source"] == "operator":
                 corners = np.asarray(params["corners_m"], dtype=float) if "corners_m" in params else self.corners
@@ -423,11 +423,32 @@ class Daemon:
         except Exception as exc:        # noqa: BLE001 - named in the fault
             raise SessionFault(f"frame grabber {g.device}: {exc}") from None
         try:
-            self.hardware = HardwareSession(self.rt, grabber, self.config)
+            camera = self._open_rgbd()
         except BaseException:
             grabber.close()
             raise
+        try:
+            self.hardware = HardwareSession(self.rt, grabber, self.config, camera)
+        except BaseException:
+            grabber.close()
+            if camera is not None:
+                camera.close()
+            raise
         return None, self.hardware.runner, self.hardware.devices
+
+    def _open_rgbd(self):
+        """The configured RGB-D camera, open (None without one); SessionFault naming the cause."""
+        r = self.config.rgbd
+        if r.kind == "none":
+            return None
+        from rus_service.hal.kinect import AzureKinect
+
+        camera = AzureKinect(device_id=r.device_id, depth_mode=r.depth_mode, with_colour=False)
+        try:
+            camera.open()
+        except Exception as exc:        # noqa: BLE001 - named in the fault
+            raise SessionFault(f"RGB-D camera ({r.kind} {r.device_id}): {exc}") from None
+        return camera
 
     def _sim_session(self, seed: int, random_pose: bool):
         """(cell, runner, devices) of a new simulated session (see the module docstring)."""

@@ -11,8 +11,9 @@ calibration, `[scan] image_offset_s`; the seed paper measured 268 ms), so a fram
 time t shows the probe where the robot tracked it at t - image_offset_s. `PoseHistory` keeps the
 tracked tool poses per control cycle against the host clock and the robot clock for that lookup.
 
-Corners: the cell has no RGB-D extrinsics in the config, so the tactile plan needs operator corners
-(`corners_source = "operator"`); `depth_points_base` says so.
+Corners: with an RGB-D camera in the config (`[rgbd]`: kind and T_base_camera, the hand-eye calibration)
+`depth_points_base` turns its next depth capture into base-frame points for the automatic corners;
+without one the tactile plan needs operator corners (`corners_source = "operator"`), and it says so.
 """
 from __future__ import annotations
 
@@ -26,10 +27,12 @@ from rus_service.control.rt_process import RTConfig, RTControlHandle
 from rus_service.control.rt_runner import RTRunner
 from rus_service.control.safety import SafetyLimits
 from rus_service.hal.grabber import FrameGrabber, GrabberError
+from rus_service.hal.rgbd import RGBDCamera, points_base_from_depth
 from rus_service.procedure import SessionFault
 
 POSE_HISTORY_S = 2.0            # tracked poses kept (s of host time): well beyond any image latency
 FRAME_TIMEOUT_S = 0.2
+DEPTH_TIMEOUT_S = 2.0          # an Azure Kinect delivers at 5-30 Hz; 2 s of silence is a fault
 
 
 def safety_limits_from(config: Config) -> SafetyLimits:
@@ -74,13 +77,19 @@ class PoseHistory:
 
 
 class HardwareDevices:
-    """The procedure's devices on the real cell: B-mode frames from `grabber` with the tracked probe pose."""
+    """The procedure's devices on the real cell: B-mode frames from `grabber` with the tracked probe pose,
+    and depth points from `camera` (an open RGBDCamera at pose T_base_camera, 4x4 m; None: no camera)."""
 
-    def __init__(self, grabber: FrameGrabber, poses: PoseHistory, pixel_spacing_m: float, image_offset_s: float):
+    def __init__(self, grabber: FrameGrabber, poses: PoseHistory, pixel_spacing_m: float, image_offset_s: float,
+                 camera: RGBDCamera | None = None, T_base_camera: np.ndarray | None = None):
+        if camera is not None and (T_base_camera is None or np.shape(T_base_camera) != (4, 4)):
+            raise ValueError("T_base_camera: a 4x4 pose is required with a camera")
         self.grabber = grabber
         self.poses = poses
         self.pixel_spacing_m = float(pixel_spacing_m)
         self.image_offset_s = float(image_offset_s)
+        self.camera = camera
+        self.T_base_camera = None if T_base_camera is None else np.asarray(T_base_camera, dtype=float)
 
     def bmode_frame(self):
         """(sequence, robot time s, image, T_base_probe at the frame's time)."""
@@ -92,8 +101,14 @@ class HardwareDevices:
         return frame.sequence, t_s, frame.image, T_base_probe
 
     def depth_points_base(self) -> np.ndarray:
-        raise SessionFault("no RGB-D camera with known extrinsics is configured: start with corners_source "
-                           "'operator' (corners.set)")
+        """(N, 3) points of the camera's next depth capture, base frame, m."""
+        if self.camera is None:
+            raise SessionFault("no RGB-D camera with known extrinsics is configured: start with corners_source "
+                               "'operator' (corners.set)")
+        frame = self.camera.read(DEPTH_TIMEOUT_S)
+        if frame is None:
+            raise SessionFault(f"RGB-D camera: no depth capture within {DEPTH_TIMEOUT_S} s")
+        return points_base_from_depth(frame.depth_m, frame.intrinsics, self.T_base_camera)
 
     def change_tool(self, tool: str) -> None:
         """The operator exchanges the tool by hand (confirmed through tool.confirm); nothing to drive here."""
@@ -102,19 +117,23 @@ class HardwareDevices:
 class HardwareSession:
     """One session's runner and devices over the daemon's long-lived real-time process."""
 
-    def __init__(self, handle: RTControlHandle, grabber: FrameGrabber, config: Config):
+    def __init__(self, handle: RTControlHandle, grabber: FrameGrabber, config: Config, camera: RGBDCamera | None = None):
         st = handle.state()
         if not st.commanding:
             raise SessionFault(f"the robot is not commanding (FRI {st.session_state.name}): start the FRI "
                                "application in TORQUE mode on the KUKA controller")
         self.grabber = grabber
+        self.camera = camera
         self.runner = RTRunner(handle, keep_alive=True)
         self.poses = PoseHistory()
         self.runner.recorders.append(self.poses.record)
         self.devices = HardwareDevices(grabber, self.poses, config.grabber.pixel_spacing_mm * 1e-3,
-                                       config.scan.image_offset_s)
+                                       config.scan.image_offset_s, camera,
+                                       None if camera is None else np.asarray(config.rgbd.T_base_camera))
 
     def close(self) -> None:
         self.runner.close()
         self.grabber.close()
+        if self.camera is not None:
+            self.camera.close()
 

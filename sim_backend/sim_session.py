@@ -16,7 +16,7 @@ import numpy as np
 from rus_service.control.core import ControlCore
 from rus_service.control.lockstep import LockstepRunner
 from rus_service.control.robot_model import RobotModel
-from rus_service.hal.rgbd import CameraIntrinsics, point_cloud_from_depth, transform_points
+from rus_service.hal.rgbd import CameraIntrinsics, points_base_from_depth
 from rus_service.planning.intercostal import apply_transform
 from rus_service.planning.metrics import hausdorff, mnnd, paired_error, transform_error
 from rus_service.planning.registration_eval import planar, random_pose
@@ -41,9 +41,7 @@ class SimDevices:
         depth = cam.render_depth(frame_index=self.depth_frames)
         self.depth_frames += 1
         intr = CameraIntrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
-        p = point_cloud_from_depth(depth, intr).reshape(-1, 3)
-        p = p[np.isfinite(p).all(axis=1)]
-        return transform_points(cam.T_base_camera, p)
+        return points_base_from_depth(depth, intr, cam.T_base_camera)
 
     def bmode_frame(self):
         seq, t_s, image = self.cell.capture_bmode()

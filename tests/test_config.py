@@ -31,6 +31,11 @@ def test_a_file_round_trip(tmp_path):
     ({"sim": {"random_pose": 1}}, "sim.random_pose"),
     ({"sim": {"transport": "udp"}}, "sim.transport"),
     ({"sim": {"rt_busy_poll": "yes"}}, "sim.rt_busy_poll"),
+    ({"rgbd": {"kind": "realsense"}}, "rgbd.kind"),
+    ({"rgbd": {"kind": "azure_kinect"}}, "rgbd.T_base_camera"),      # a camera needs its calibrated pose
+    ({"rgbd": {"kind": "azure_kinect", "T_base_camera": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 1], [0, 0, 0, 1]]}},
+     "rgbd.T_base_camera"),                                          # a reflection
+    ({"rgbd": {"T_base_camera": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]}}, "rgbd.T_base_camera"),
     ({"sim": {"lockstep": False}}, "sim.lockstep"),          # wall-clock simulation: in-process only
     ({"fri": {"busy_poll": True}}, "fri.busy_poll"),         # spinning under SCHED_FIFO gets throttled
     ({"fri": {"realtime_priority": 100}}, "fri.realtime_priority"),

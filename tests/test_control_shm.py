@@ -1,5 +1,6 @@
 """Seqlock latest-value records in shared memory (rus_service/control/shm.py)."""
 import multiprocessing
+import time
 
 import numpy as np
 import pytest
@@ -24,11 +25,15 @@ def _writer(name: str, go, reader_done, results) -> None:
 
 
 def _reader(name: str, go, reader_done, results) -> None:
+    """READS reads, and on until they have seen 3 different writes (the writer may start late on a loaded host;
+    the deadline only bounds a writer that never writes)."""
     record = SharedRecord(WIDE, name)
     go.wait()
-    torn = backwards = 0
+    torn = backwards = reads = 0
     seen, last = set(), 0.0
-    for _ in range(READS):
+    deadline = time.monotonic() + 30.0
+    while (reads < READS or len(seen) < 3) and time.monotonic() < deadline:
+        reads += 1
         record.fetch()
         first = record.local[0]
         if not np.all(record.local == first):

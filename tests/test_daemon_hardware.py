@@ -10,6 +10,7 @@ from bus_testnet import free_port
 from rus_service.config import Config
 from rus_service.daemon import Daemon, run_daemon
 from rus_service.hal.fri.enums import SessionState
+from rus_service.procedure import SessionFault
 from rus_service.rpc import InvalidState
 from sim_backend.fake_ft import ManualFTBackend
 from sim_backend.netft_emulator import NetFTEmulator
@@ -45,3 +46,21 @@ def test_an_unreachable_ft_sensor_stops_the_daemon_at_start_up(tmp_path, capsys)
     assert run_daemon(robot_pc_config(port, port), tmp_path, sim=False) == 1
     err = capsys.readouterr().err
     assert "cannot start the devices" in err and "real-time process failed to start" in err
+
+
+def test_automatic_corners_need_a_configured_camera_and_a_missing_sdk_is_named(tmp_path):
+    with NetFTEmulator(ManualFTBackend()) as netft:
+        cfg = robot_pc_config(netft.udp_port, netft.http_port)
+        daemon = Daemon(cfg, tmp_path, sim=False)
+        try:
+            daemon.start_devices()
+            daemon.rt.state = lambda real=daemon.rt.state: replace(real(), commanding=True)   # past the robot check
+            with pytest.raises(InvalidState, match=r"\[rgbd\]"):
+                daemon._session_start({"corners_source": "rgbd"})
+            assert daemon.session_count == 0
+            pose = [[1.0, 0.0, 0.0, 0.6], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.2], [0.0, 0.0, 0.0, 1.0]]
+            daemon.config = replace(cfg, rgbd=replace(cfg.rgbd, kind="azure_kinect", T_base_camera=pose))
+            with pytest.raises(SessionFault, match="pyk4a"):     # the optional extra is not installed here
+                daemon._open_rgbd()
+        finally:
+            daemon.shutdown()

@@ -19,7 +19,9 @@ from rus_service.control.motion import LinearMove
 from rus_service.control.rt_process import RTControlHandle
 from rus_service.control.safety import TripReason
 from rus_service.hal.fri.enums import ClientCommandMode, SessionState
-from rus_service.hardware_session import HardwareSession, rt_config_from
+from rus_service.hal.rgbd import CameraIntrinsics, RGBDCamera, RGBDFrame
+from rus_service.hardware_session import HardwareDevices, HardwareSession, PoseHistory, rt_config_from
+from rus_service.procedure import SessionFault
 from sim_backend.cell import CellConfig, SimCell
 from sim_backend.fri_emulator import FriEmulator, QualityThresholds
 from sim_backend.netft_emulator import NetFTEmulator
@@ -148,3 +150,42 @@ def test_frames_get_the_tracked_pose_of_their_capture_time(robot):
     assert len(errors) >= 10
     # the tool moves at up to 20 mm/s: the pose at the frame's arrival instead would be ~2 mm off
     assert np.median(errors) < 0.5e-3 and max(errors) < 1.0e-3
+
+
+class PlaneCamera(RGBDCamera):
+    """An RGB-D camera that sees a plane 1 m along its axis (one pixel without depth), or nothing."""
+
+    def __init__(self, silent: bool = False):
+        self.silent = silent
+        self.closed = False
+
+    def open(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.closed = True
+
+    def read(self, timeout_s: float):
+        if self.silent:
+            return None
+        depth = np.ones((6, 8))
+        depth[0, 0] = 0.0
+        return RGBDFrame(depth_m=depth, colour=None, intrinsics=CameraIntrinsics(500.0, 500.0, 3.5, 2.5, 8, 6),
+                         device_timestamp_ns=0, host_receive_ns=time.monotonic_ns())
+
+
+def test_depth_points_come_from_the_configured_camera_through_its_calibrated_pose():
+    T_base_camera = np.array([[1.0, 0.0, 0.0, 0.6], [0.0, -1.0, 0.0, 0.1], [0.0, 0.0, -1.0, 1.2], [0, 0, 0, 1]])
+    devices = HardwareDevices(None, PoseHistory(), 1e-4, 0.0, PlaneCamera(), T_base_camera)   # looking down
+    p_base = devices.depth_points_base()
+    assert p_base.shape == (47, 3)                                   # the pixel without depth is left out
+    np.testing.assert_allclose(p_base[:, 2], 0.2)                    # 1 m below the camera at 1.2 m
+    # pixel (u 4, v 3), row-major after the dropped (0, 0): 0.5 px right of and below the principal point,
+    # (1, 1) mm off the axis in the camera frame, whose y axis points along -y of the base
+    np.testing.assert_allclose(p_base[3 * 8 + 4 - 1], (0.601, 0.099, 0.2))
+    with pytest.raises(SessionFault, match="no depth capture"):
+        HardwareDevices(None, PoseHistory(), 1e-4, 0.0, PlaneCamera(silent=True), T_base_camera).depth_points_base()
+    with pytest.raises(SessionFault, match="operator"):
+        HardwareDevices(None, PoseHistory(), 1e-4, 0.0).depth_points_base()
+    with pytest.raises(ValueError, match="T_base_camera"):
+        HardwareDevices(None, PoseHistory(), 1e-4, 0.0, PlaneCamera())

@@ -103,6 +103,13 @@ def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
+def points_base_from_depth(depth_m: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray) -> np.ndarray:
+    """(N, 3) points of a depth image in the base frame, m: the pixels with depth, through the camera's pose
+    T_base_camera (4x4)."""
+    p_camera = point_cloud_from_depth(depth_m, intrinsics).reshape(-1, 3)
+    return transform_points(T_base_camera, p_camera[np.isfinite(p_camera).all(axis=1)])
+
+
 class RGBDCamera(abc.ABC):
     """A source of RGB-D captures (an Azure Kinect, or the cell's fake)."""
 
