@@ -8,6 +8,7 @@ from pathlib import Path
 
 from rus_service.cli_client import register as register_client
 from rus_service.cli_perception import register_perception
+from rus_service.config import SIM_TRANSPORTS
 
 
 def _print_json(doc: dict) -> None:
@@ -200,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job: a whole simulated scan session through the daemon and the client")
     p.add_argument("--out", required=True, help="output folder: report, figures, MCAP log")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--transport", choices=("wire", "inprocess"), default="inprocess",
+    p.add_argument("--transport", choices=SIM_TRANSPORTS, default="inprocess",
                    help="inprocess (default): the control core in the daemon, ~4 min; wire: the real-time process "
                         "with the real FRI and Net F/T drivers against the emulators, ~18 min on 2 cores")
     p.add_argument("--rt-busy-poll", action="store_true", help="wire: [sim] rt_busy_poll (~13 min on 2 cores)")
@@ -214,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", nargs="*", help="Zenoh listen endpoints (override the config)")
     p.add_argument("--robot", help="robot name (override the config)")
     p.add_argument("--phantom", help="simulation: phantom preset or spec (override the config)")
-    p.add_argument("--transport", choices=("wire", "inprocess"), help="simulation: [sim] transport (override the config)")
+    p.add_argument("--transport", choices=SIM_TRANSPORTS, help="simulation: [sim] transport (override the config)")
     p.add_argument("--rt-busy-poll", action="store_true",
                    help="simulation over the wire: the real-time process spins on its socket ([sim] rt_busy_poll)")
     p.set_defaults(func=cmd_daemon)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from rus_service.bus import BusConfig
+from rus_service.hal.kinect import DEPTH_MODES
 
 
 class ConfigError(ValueError):
@@ -108,6 +109,7 @@ class SimSection:
     rt_busy_poll: bool = False
 
 
+SIM_TRANSPORTS = ("wire", "inprocess")     # [sim] transport (see SimSection)
 Row4 = tuple[float, float, float, float]
 _UNSET_POSE: tuple[Row4, Row4, Row4, Row4] = ((0.0,) * 4,) * 4
 
@@ -143,8 +145,8 @@ _CHOICES = {
     "ft.kind": ("netft", "serial"), "ft.mode": ("realtime", "buffered"),
     "grabber.pixel_format": ("YUYV", "NV12", "BGR3", "RGB3", "GREY"), "scan.corners_source": ("rgbd", "operator"),
     "rgbd.kind": ("none", "azure_kinect"),
-    "rgbd.depth_mode": ("NFOV_2X2BINNED", "NFOV_UNBINNED", "WFOV_2X2BINNED", "WFOV_UNBINNED"),
-    "sim.transport": ("wire", "inprocess"),
+    "rgbd.depth_mode": DEPTH_MODES,
+    "sim.transport": SIM_TRANSPORTS,
 }
 _RANGES = {
     "fri.port": (1, 65535), "ft.rdt_port": (1, 65535), "ft.http_port": (1, 65535), "ft.rdt_rate_hz": (1, 7000),

@@ -18,10 +18,12 @@ control core (impedance, safety supervisor, torque guard) runs in this process, 
 Robot PC (`--config` without `--sim`): `start_devices` starts the real-time process (FRI client and
 Net F/T driver from the config) once, for the daemon's lifetime; each session drives it in real time
 with the V4L2 grabber (`hardware_session`), and keeps its runner until the next session or shutdown
-so that the loop holds where the session left the robot. Sessions there need operator corners.
+so that the loop holds where the session left the robot. Corners there come from the operator, or from
+the RGB-D camera when `[rgbd]` names one.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -418,22 +420,17 @@ class Daemon:
         g = self.config.grabber
         grabber = V4L2Grabber(g.device, width=g.width, height=g.height, pixel_format=g.pixel_format,
                               buffer_count=g.buffers)
-        try:
-            grabber.open()
-        except Exception as exc:        # noqa: BLE001 - named in the fault
-            raise SessionFault(f"frame grabber {g.device}: {exc}") from None
-        try:
+        with contextlib.ExitStack() as opened:       # closes what was opened if a later step fails
+            try:
+                grabber.open()
+            except Exception as exc:        # noqa: BLE001 - named in the fault
+                raise SessionFault(f"frame grabber {g.device}: {exc}") from None
+            opened.callback(grabber.close)
             camera = self._open_rgbd()
-        except BaseException:
-            grabber.close()
-            raise
-        try:
-            self.hardware = HardwareSession(self.rt, grabber, self.config, camera)
-        except BaseException:
-            grabber.close()
             if camera is not None:
-                camera.close()
-            raise
+                opened.callback(camera.close)
+            self.hardware = HardwareSession(self.rt, grabber, self.config, camera)
+            opened.pop_all()                                # the session owns them now
         return None, self.hardware.runner, self.hardware.devices
 
     def _open_rgbd(self):

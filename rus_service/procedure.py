@@ -559,8 +559,7 @@ def target_outline_points(frames, pixel_spacing_m: float, band_m: tuple[float, f
         cols_ok[:margin] = cols_ok[len(cols_ok) - margin:] = False
         rows_ok = (rows >= r0 + margin) & (rows < r1 - margin)
         v, u = np.nonzero(edge & rows_ok[:, None] & cols_ok[None, :])
-        p_probe = pixel_to_probe(u, v, mask.shape[1], s)
-        pts.append(p_probe @ T_base_probe[:3, :3].T + T_base_probe[:3, 3])
+        pts.append(apply_transform(T_base_probe, pixel_to_probe(u, v, mask.shape[1], s)))
     return np.vstack(pts) if pts else np.zeros((0, 3))
 
 

@@ -23,8 +23,9 @@ from sim_backend.sim_session import SimDevices, build_sim_cell
 
 ANSWER_TIMEOUT_S = 2.0       # lock-step: the loop answers at once; a 2 s silence is a fault, not load
 BRING_UP_CYCLES = 5000       # robot cycles allowed from session open to commanding
-# The loop blocks between robot steps, so SCHED_FIFO (where granted) cannot starve the host; it makes the
-# loop's wake-up immediate on a loaded machine, where each hand-over would otherwise wait for a time slice.
+# SCHED_FIFO (where granted) makes the loop's wake-up immediate on a loaded machine, where each hand-over
+# would otherwise wait for a time slice. A sleeping loop blocks between robot steps and cannot starve the
+# host; a busy-polling one (busy_poll) holds its core, less the kernel's real-time throttling.
 WIRE_RT_PRIORITY = 50
 
 

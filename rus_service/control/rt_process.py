@@ -587,11 +587,8 @@ class RTControlHandle:
         (`commands_refused`) while a trip is latched."""
         if tool not in TOOLS:
             raise ValueError(f"tool must be one of {TOOLS}, got {tool!r}")
-        c = self._commands.fields
-        c["tool_code"][0] = TOOLS.index(tool)
-        c["tool_seq"][0] += 1
-        self._commands.publish()
-        return int(c["tool_seq"][0])
+        self._commands.fields["tool_code"][0] = TOOLS.index(tool)
+        return self._bump("tool_seq")
 
     # --- state --------------------------------------------------------------------------------------
 

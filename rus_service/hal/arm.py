@@ -11,12 +11,12 @@ own clock (FRI monitorData.timestamp, Unix time of the robot state, ns). Joint a
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Protocol, Union
 
 import numpy as np
 
+from rus_service.control.vec3 import all_finite
 from rus_service.hal.fri.enums import (
     ClientCommandMode, ConnectionQuality, ControlMode, OperationMode, OverlayType, SafetyState, SessionState,
 )
@@ -68,15 +68,12 @@ def _joint_vector(value, field: str, size: int) -> np.ndarray | None:
     """A float64 copy of `value` with shape (size,), every value finite; ValueError naming `field`.
 
     This runs in every control cycle, so a float64 array of the right shape (what controllers
-    compute) takes a short path: a copy and one Python sum of its values, which is finite exactly
-    when every value is, unless finite values overflow the sum; only then is each value checked.
+    compute) skips the conversion and its shape check.
     """
     if value is None:
         return None
     if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (size,):
         array = value.copy()
-        if math.isfinite(sum(array.tolist())):
-            return array
     else:
         try:
             array = np.array(value, dtype=np.float64)
@@ -84,8 +81,9 @@ def _joint_vector(value, field: str, size: int) -> np.ndarray | None:
             raise ValueError(f"{field} must be {size} numbers") from None
         if array.shape != (size,):
             raise ValueError(f"{field} must have exactly {size} values, got shape {array.shape}")
-    if not np.isfinite(array).all():
-        raise ValueError(f"{field} must be finite, got {array.tolist()}")
+    values = array.tolist()
+    if not all_finite(values):
+        raise ValueError(f"{field} must be finite, got {values}")
     return array
 
 
