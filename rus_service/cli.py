@@ -245,7 +245,7 @@ def register_log(groups: dict) -> None:
 def cmd_bench_control(args) -> int:
     from rus_service.control.bench import run_control_bench
 
-    _print_json(run_control_bench(args.seconds, args.reference_seconds, not args.no_load))
+    _print_json(run_control_bench(args.seconds, args.reference_seconds, not args.no_load, args.schedule))
     return 0
 
 
@@ -256,6 +256,9 @@ def register_bench(groups: dict) -> None:
     p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--reference-seconds", type=float, default=None)
     p.add_argument("--no-load", action="store_true", help="without the CPU-loading process")
+    p.add_argument("--schedule", default="shared", choices=("shared", "isolated"),   # control.bench.SCHEDULES
+                   help="shared: the loop SCHED_FIFO on the last CPU, sleeping between cycles; isolated: the loop "
+                        "alone on the last CPU, busy-polling, everything else on the other CPUs (an isolated core)")
     p.set_defaults(func=cmd_bench_control)
     p = groups["bench"].add_parser("fri", help="FRI client against the emulator on loopback, real-time")
     p.add_argument("--json", action="store_true", help="print JSON (the only format)")
@@ -285,8 +288,21 @@ def register_sim(groups: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Bad input (a missing or malformed file, an out-of-range value) ends with exit
+    status 2 and a one-line message; a run that fails (a bench whose emulator never got going, a device
+    that does not answer) with 1. Anything else is a bug and keeps its traceback."""
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, OSError) as exc:
+        if isinstance(exc, (ConnectionError, TimeoutError)):
+            print(f"rus: failed: {exc}", file=sys.stderr)
+            return 1
+        print(f"rus: error: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        print(f"rus: failed: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -10,6 +10,12 @@ loop, dominates the misses); the loop asks for SCHED_FIFO 80 on the last CPU.
 The same command then runs the reference: the same processes and set-up with `loop="reference"`
 (a joint PD hold instead of the control core), whose miss rate is the floor this host allows.
 
+Two schedules (SCHEDULE_DETAIL): "shared" as above, the loop sleeping between cycles on a CPU that the
+load may also use; "isolated", the robot PC's set-up of deploy/realtime-host.md on an isolated core: the
+loop alone on the last CPU, busy-polling at normal priority, and this process, the robot and the load kept
+on the other CPUs. The bench can keep only its own processes off that CPU (isolcpus keeps everything off),
+so "isolated" measures what it names only on a host where nothing else runs there.
+
 A cycle is late when the robot got its answer more than one send period after it sent the
 message, or never (the emulator's latency and miss counts over the overlay). Times are wall clock,
 `time.monotonic_ns`, measured in the control process.
@@ -18,6 +24,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import os
 import time
 
 import numpy as np
@@ -31,8 +38,29 @@ _READY_TIMEOUT_S = 10.0
 _LOAD_MARGIN_S = 20.0          # the load process stops by itself this long after the run should end
 
 
-def cpu_load(until_monotonic_s: float) -> None:
-    """Busy loop until the monotonic clock reaches until_monotonic_s (s): the competing load."""
+SCHEDULES = ("shared", "isolated")
+SCHEDULE_DETAIL = {
+    "shared": "FRI emulator, real-time 1 ms send period; the loop SCHED_FIFO 80 on the last CPU, sleeping in "
+              "poll(); the load on any CPU",
+    "isolated": "FRI emulator, real-time 1 ms send period; the loop alone on the last CPU (an isolated core, as "
+                "deploy/realtime-host.md sets up), normal priority, busy-polling its socket ([fri] busy_poll); "
+                "the emulator, the load and the bench on the other CPUs",
+}
+
+
+def _other_cpus() -> set[int]:
+    """Every CPU this process may use except the last: where the rest goes when the last one is isolated."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if len(allowed) < 2:
+        raise ValueError(f"the isolated schedule needs at least 2 CPUs, this process may use {allowed}")
+    return set(allowed[:-1])
+
+
+def cpu_load(until_monotonic_s: float, cpus: set[int] | None = None) -> None:
+    """Busy loop until the monotonic clock reaches until_monotonic_s (s): the competing load, on `cpus`
+    (None: wherever the scheduler puts it)."""
+    if cpus is not None:
+        os.sched_setaffinity(0, cpus)
     count = 0
     while time.monotonic() < until_monotonic_s:
         count += 1
@@ -89,8 +117,24 @@ def _percentile_us(values_ns: np.ndarray, q: float) -> float | None:
     return round(float(np.percentile(values_ns, q)) * 1e-3, 1) if values_ns.size else None
 
 
-def run_loop_measurement(loop: str, seconds: float, load: bool = True) -> dict:
-    """One run of the real-time process (`loop` = "control" or "reference") against the robot emulator."""
+def run_loop_measurement(loop: str, seconds: float, load: bool = True, schedule: str = "shared") -> dict:
+    """One run of the real-time process (`loop` = "control" or "reference") against the robot emulator,
+    with the `schedule` of SCHEDULE_DETAIL."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    own_cpus = os.sched_getaffinity(0)
+    if schedule == "shared":
+        return _measure(loop, seconds, load, None, None)
+    others = _other_cpus()
+    os.sched_setaffinity(0, others)    # this process and what it spawns stay off the loop's core
+    try:
+        return _measure(loop, seconds, load, max(own_cpus), others)
+    finally:
+        os.sched_setaffinity(0, own_cpus)
+
+
+def _measure(loop: str, seconds: float, load: bool, isolated_cpu: int | None, others: set[int] | None) -> dict:
+    """run_loop_measurement's run; isolated_cpu None: the shared schedule, else the loop's own CPU."""
     context = multiprocessing.get_context("spawn")
     robot_conn, child_conn = context.Pipe()
     robot = context.Process(target=_robot_process, name="fri-robot", args=(seconds, child_conn), daemon=True)
@@ -101,12 +145,15 @@ def run_loop_measurement(loop: str, seconds: float, load: bool = True) -> dict:
         if not robot_conn.poll(60.0):
             raise RuntimeError("the robot emulator process did not start")
         ports = robot_conn.recv()
+        isolated = isolated_cpu is not None
         handle = RTControlHandle(RTConfig(loop=loop, ft_rdt_port=ports["ft_rdt_port"],
                                           ft_http_port=ports["ft_http_port"],
-                                          record_cycles=int(round(seconds / SEND_PERIOD_S)) + 1000))
+                                          record_cycles=int(round(seconds / SEND_PERIOD_S)) + 1000,
+                                          realtime_priority=None if isolated else 80,
+                                          cpu=isolated_cpu if isolated else -1, fri_busy_poll=isolated))
         if load:
             loader = context.Process(target=cpu_load, name="cpu-load", daemon=True,
-                                     args=(time.monotonic() + seconds + _LOAD_MARGIN_S,))
+                                     args=(time.monotonic() + seconds + _LOAD_MARGIN_S, others))
             loader.start()
         robot_conn.send(handle.fri_address)
         T_hold = None
@@ -148,8 +195,10 @@ def run_loop_measurement(loop: str, seconds: float, load: bool = True) -> dict:
     }
 
 
-def run_control_bench(seconds: float = 30.0, reference_seconds: float | None = None, load: bool = True) -> dict:
-    """The control loop for `seconds`, then the reference loop (default: as long), both under CPU load.
+def run_control_bench(seconds: float = 30.0, reference_seconds: float | None = None, load: bool = True,
+                      schedule: str = "shared") -> dict:
+    """The control loop for `seconds`, then the reference loop (default: as long), both under CPU load and
+    with the same `schedule` ("shared" or "isolated", see SCHEDULE_DETAIL).
 
     Returns {"cycles", "late_cycles", "miss_rate", "compute_us_p50", "compute_us_p99",
     "period_jitter_us_p99", "reference_miss_rate", ...}: compute_us = the control core's cycle
@@ -163,13 +212,15 @@ def run_control_bench(seconds: float = 30.0, reference_seconds: float | None = N
     if not (isinstance(reference_seconds, (int, float)) and math.isfinite(reference_seconds)
             and 0 < reference_seconds <= 3600):
         raise ValueError(f"reference_seconds must be in (0, 3600], got {reference_seconds!r}")
-    control = run_loop_measurement("control", float(seconds), load)
-    reference = run_loop_measurement("reference", float(reference_seconds), load)
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    control = run_loop_measurement("control", float(seconds), load, schedule)
+    reference = run_loop_measurement("reference", float(reference_seconds), load, schedule)
     result = dict(control)
     result["reference_miss_rate"] = reference["miss_rate"]
     result.update({f"reference_{key}": reference[key] for key in
                    ("cycles", "late_cycles", "cycle_us_p50", "cycle_us_p99", "period_jitter_us_p99",
                     "overlay_state_at_end", "termination")})
     result.update({"seconds": float(seconds), "reference_seconds": float(reference_seconds), "cpu_load": load,
-                   "schedule": "FRI emulator, real-time 1 ms send period"})
+                   "schedule": schedule, "schedule_detail": SCHEDULE_DETAIL[schedule]})
     return result

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rus_service.control import _kernel
 from rus_service.control.ft_compensation import FTCompensator, ToolLoad, tool_load
 from rus_service.control.impedance import CartesianImpedanceController, ImpedanceGains, hold_gains
 from rus_service.control.robot_model import RobotModel
@@ -58,8 +59,8 @@ class ControlCore:
         q_lower, q_upper, _, _ = model.joint_limits()
         self.supervisor = SafetySupervisor(limits or SafetyLimits(), q_lower, q_upper)
         self.compensator = FTCompensator(load or tool_load(model.tool))
-        self._q_prev = q0.tolist()     # rad, and the filtered velocity (rad/s), as plain floats
-        self._dq = [0.0] * 7
+        self._q_prev = q0.copy()       # rad, and the filtered velocity (rad/s): updated in place by the kernel
+        self._dq = np.zeros(7)
         self._alpha = float(1.0 - np.exp(-2.0 * np.pi * VELOCITY_FILTER_HZ * self.dt_s))
         self._t_prev_s: float | None = None      # robot time of the previous cycle, s
         self._target_t_s = 0.0
@@ -103,27 +104,21 @@ class ControlCore:
     # --- the loop's side ----------------------------------------------------------------------------
 
     def cycle(self, inp: CycleInput) -> CycleOutput:
-        q = np.asarray(inp.q, dtype=float)
-        q_list = q.tolist()
+        q = np.ascontiguousarray(inp.q, dtype=float)
         t_s = inp.t_s
         # finite differences over the measured interval: a message the FRI client skipped as stale (it only
         # answers the newest) spans two periods, which the nominal period would count as double speed
         t_prev, self._t_prev_s = self._t_prev_s, t_s
         dt_s = t_s - t_prev if t_prev is not None and t_s > t_prev else self.dt_s
-        alpha = self._alpha
-        self._dq = dq_list = [v + alpha * ((x - x_prev) / dt_s - v)
-                              for x, x_prev, v in zip(q_list, self._q_prev, self._dq)]
-        self._q_prev = q_list
-        dq = np.array(dq_list)
+        dq = self._dq
+        _kernel.filter_velocity(q, self._q_prev, dq, self._alpha, dt_s)
         T_tool, jac, coriolis = self.model.control_terms(q, dq)
-        T_rows = T_tool.tolist()
-        (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz), _ = T_rows
+        (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz), _ = T_tool.tolist()
         twist = jac.dot(dq)
-        twist_list = twist.tolist()
         # the sensor's axes are the tool's (RobotModel checks)
         wrench_tool = self.compensator.contact_wrench_floats(np.asarray(inp.ft_wrench_sensor, dtype=float),
                                                              ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)))
-        inputs = SafetyInputs(q_list, (px, py, pz), twist_list[:3],
+        inputs = SafetyInputs(q.tolist(), (px, py, pz), twist[:3].tolist(),
                               math.hypot(wrench_tool[0], wrench_tool[1], wrench_tool[2]), t_s - inp.ft_t_s,
                               inp.ft_saturated, inp.ft_error, inp.fri_quality_ok, t_s - self._target_t_s,
                               t_s - self._heartbeat_t_s)
@@ -134,7 +129,7 @@ class ControlCore:
             self.controller.set_gains(hold_gains(), blend_s=0.0)
         if self._retract_from is not None:
             self.controller.set_target(self._retract_target(t_s))
-        tau = self.controller.torque(q_list, dq_list, T_rows, T_tool[:3, :3], jac, twist_list, coriolis)
+        tau = self.controller.torque(q, dq, T_tool, jac, twist, coriolis)
         out = CycleOutput(self.supervisor.guard_torque(tau), T_tool, twist, np.array(wrench_tool), new_trip)
         self.last_output = out
         return out

@@ -13,14 +13,11 @@ through `set_gains(gains, blend_s)`, which interpolates every parameter linearly
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
-from scipy.linalg.blas import dsyrk as _dsyrk
-from scipy.linalg.lapack import dposv as _dposv
 
+from rus_service.control import _kernel
 from rus_service.control.robot_model import RobotModel
 from rus_service.control.vec3 import all_finite
 
@@ -37,6 +34,7 @@ SCAN_ROT_STIFFNESS_NM_RAD = 40.0
 TWIST_STIFFNESS_NM_RAD = 5.0
 TWIST_DAMPING_NMS_RAD = 0.1
 NULLSPACE_DAMPING_RATIO = 0.7
+PSEUDO_INVERSE_DAMPING = 1e-4   # lambda of the null-space projector's (J J^T + lambda I)^-1
 DELAY_STABILITY_LIMIT = 0.5   # D_joint * dt / M_jj below this per joint (one cycle of actuation delay)
 
 
@@ -141,32 +139,39 @@ class JointState:
     dq: np.ndarray   # rad/s (estimated from positions: FRI sends none)
 
 
-def _gain_values(gains: ImpedanceGains) -> tuple[float, ...]:
-    """The 21 numbers of a gain set as plain floats: stiffness (6), damping (6), wrench_ff (6), null-space
-    stiffness, position and rotation error clips (the order `CartesianImpedanceController` unpacks)."""
-    return (*gains.stiffness.tolist(), *gains.damping.tolist(), *gains.wrench_ff.tolist(),
-            float(gains.nullspace_stiffness_nm_rad), float(gains.max_position_error_m),
-            float(gains.max_rotation_error_rad))
+def _gain_values(gains: ImpedanceGains) -> np.ndarray:
+    """The 21 numbers of a gain set: stiffness (6), damping (6), wrench_ff (6), null-space stiffness, position
+    and rotation error clips (the first 21 entries of the kernel's parameter vector, in its order)."""
+    return np.concatenate((gains.stiffness, gains.damping, gains.wrench_ff,
+                           (gains.nullspace_stiffness_nm_rad, gains.max_position_error_m,
+                            gains.max_rotation_error_rad)))
 
 
 class CartesianImpedanceController:
-    """Tool-frame Cartesian impedance about a target pose `T_base_tool_d` (set by motion primitives)."""
+    """Tool-frame Cartesian impedance about a target pose `T_base_tool_d` (set by motion primitives).
+
+    The law itself runs in the compiled kernel (`_kernel.impedance_torque`) on one parameter vector that
+    this object keeps current: gains (blended), target, posture, null-space damping and lambda.
+    """
 
     def __init__(self, model: RobotModel, gains: ImpedanceGains, q_posture: np.ndarray, dt_s: float = 1e-3):
         self.model = model
         self.dt_s = float(dt_s)
         self._q_posture = np.asarray(q_posture, dtype=float).copy()
-        self._q_posture_floats = self._q_posture.tolist()
+        self._params = np.zeros(_kernel.P_LEN)
         self.set_target(model.T_base_frame(self._q_posture, "tool"))
         self._gains_from = self._gains_to = self._gains = gains
-        self._values_from = self._values_to = self._values = _gain_values(gains)
+        self._values_from = self._values_to = _gain_values(gains)
+        self._params[_kernel.P_STIFFNESS:_kernel.P_TARGET_P] = self._values_to
         self._blend_cycles = 0
         self._blend_done = 0
-        self._lambda_eye6 = 1e-4 * np.eye(6)   # damping of the pseudo-inverse
-        self._last_wrench_tool = (0.0,) * 6
         # Per-joint null-space damping from the inertia at the posture (it varies little over a scan).
         self._nullspace_damping = nullspace_damping(model, self._q_posture, gains.nullspace_stiffness_nm_rad)
-        self._nullspace_damping_floats = self._nullspace_damping.tolist()
+        self._params[_kernel.P_Q_POSTURE:_kernel.P_D_NULL] = self._q_posture
+        self._params[_kernel.P_D_NULL:_kernel.P_LAMBDA] = self._nullspace_damping
+        self._params[_kernel.P_LAMBDA] = PSEUDO_INVERSE_DAMPING
+        self._tau = np.zeros(7)             # the kernel's outputs (copied out before anyone sees them)
+        self._wrench_tool = np.zeros(6)
 
     @property
     def q_posture(self) -> np.ndarray:
@@ -183,8 +188,8 @@ class CartesianImpedanceController:
         if T.shape != (4, 4) or not all_finite(T.ravel().tolist()):
             raise ValueError("T_base_tool_d must be a finite 4x4 matrix")
         self._T_d = T
-        self._p_d = (T[0, 3].item(), T[1, 3].item(), T[2, 3].item())
-        self._R_d = T[:3, :3]
+        self._params[_kernel.P_TARGET_P:_kernel.P_TARGET_R] = T[:3, 3]
+        self._params[_kernel.P_TARGET_R:_kernel.P_Q_POSTURE] = T[:3, :3].ravel()
 
     @property
     def gains(self) -> ImpedanceGains:
@@ -196,27 +201,29 @@ class CartesianImpedanceController:
     @property
     def last_wrench_tool(self) -> np.ndarray:
         """(6,) the task wrench commanded in the last cycle, tool frame (N, Nm): for logs."""
-        return np.array(self._last_wrench_tool)
+        return self._wrench_tool.copy()
 
     def set_gains(self, gains: ImpedanceGains, blend_s: float = 0.5) -> None:
         """Move to `gains` linearly over `blend_s` seconds (0: at once)."""
-        self._gains_from, self._values_from = self.gains, self._values
+        self._gains_from = self.gains
+        self._values_from = self._params[_kernel.P_STIFFNESS:_kernel.P_TARGET_P].copy()
         self._gains_to, self._values_to = gains, _gain_values(gains)
         self._blend_cycles = max(int(round(blend_s / self.dt_s)), 0)
         self._blend_done = 0
         if self._blend_cycles == 0:
-            self._gains, self._values = gains, self._values_to
+            self._gains = gains
+            self._params[_kernel.P_STIFFNESS:_kernel.P_TARGET_P] = self._values_to
 
     @property
     def blending(self) -> bool:
         return self._blend_done < self._blend_cycles
 
     def _advance_blend(self) -> None:
-        """One blend step: the same interpolation as `blend_gains`, on the plain floats (the gain set itself
-        is built only when someone asks for `gains`)."""
+        """One blend step: the same interpolation as `blend_gains`, on the parameter vector (the gain set
+        itself is built only when someone asks for `gains`)."""
         self._blend_done += 1
         s = self._blend_done / self._blend_cycles
-        self._values = tuple((1.0 - s) * u + s * v for u, v in zip(self._values_from, self._values_to))
+        self._params[_kernel.P_STIFFNESS:_kernel.P_TARGET_P] = (1.0 - s) * self._values_from + s * self._values_to
         self._gains = None
 
     def update(self, state: JointState, kinematics: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
@@ -233,55 +240,23 @@ class CartesianImpedanceController:
                 twist_base: np.ndarray) -> np.ndarray:
         """`update` for a caller that has the kinematics at q: T_base_tool (4x4), the 6x7 base-aligned tool
         Jacobian and the tool twist [v; w] = J dq (m/s, rad/s, base axes); q (rad) and dq (rad/s) as (7,)
-        float arrays. Returns the joint torque (Nm, (7,))."""
-        return self.torque(q.tolist(), dq.tolist(), T_base_tool.tolist(), T_base_tool[:3, :3], jac_tool_base,
-                           twist_base.tolist(), self.model.coriolis(q, dq))
+        arrays. Returns the joint torque (Nm, (7,), a fresh array)."""
+        arrays = [np.ascontiguousarray(a, dtype=float) for a in (q, dq, T_base_tool, jac_tool_base, twist_base)]
+        return self.torque(*arrays, self.model.coriolis(q, dq)).copy()
 
-    def torque(self, q: list, dq: list, T_base_tool_rows: list, R_base_tool: np.ndarray,
-               jac_tool_base: np.ndarray, twist_base: list, coriolis_nm: np.ndarray) -> np.ndarray:
-        """`command` with everything the model gives precomputed: the 1 kHz loop's call, no checks.
+    def torque(self, q: np.ndarray, dq: np.ndarray, T_base_tool: np.ndarray, jac_tool_base: np.ndarray,
+               twist_base: np.ndarray, coriolis_nm: np.ndarray) -> np.ndarray:
+        """`command` with everything the model gives precomputed: the 1 kHz loop's call.
 
-        q (rad), dq (rad/s): 7 plain floats each; T_base_tool_rows: the tool pose's rows as lists of floats;
-        R_base_tool its 3x3 rotation (array); twist_base: [v; w] as 6 floats (m/s, rad/s, base axes);
-        coriolis_nm: C(q, dq) dq (7,) Nm. Vectors are plain floats; numpy only where a matrix is involved.
+        Contiguous float64 arrays: q (7,) rad, dq (7,) rad/s, T_base_tool (4, 4), jac_tool_base (6, 7) base
+        aligned, twist_base (6,) [v; w] (m/s, rad/s, base axes), coriolis_nm = C(q, dq) dq (7,) Nm (a wrong
+        shape or dtype raises ValueError). Returns the controller's own (7,) torque buffer (Nm), valid
+        until the next call: copy it to keep it.
         """
         if self._blend_done < self._blend_cycles:
             self._advance_blend()
-        (kx, ky, kz, kwx, kwy, kwz, dx, dy, dz, dwx, dwy, dwz, ffx, ffy, ffz, ffmx, ffmy, ffmz,
-         k_null, max_position_error_m, max_rotation_error_rad) = self._values
-        jac = jac_tool_base
-        (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz), _ = T_base_tool_rows
-        tx, ty, tz = self._p_d
-        ux, uy, uz = tx - px, ty - py, tz - pz
-        ex, ey, ez = r00 * ux + r10 * uy + r20 * uz, r01 * ux + r11 * uy + r21 * uz, r02 * ux + r12 * uy + r22 * uz
-        n = math.sqrt(ex * ex + ey * ey + ez * ez)
-        if n > max_position_error_m:
-            s = max_position_error_m / n
-            ex, ey, ez = ex * s, ey * s, ez * s
-        erx, ery, erz = pin.log3(R_base_tool.T.dot(self._R_d)).tolist()
-        n = math.sqrt(erx * erx + ery * ery + erz * erz)
-        if n > max_rotation_error_rad:
-            s = max_rotation_error_rad / n
-            erx, ery, erz = erx * s, ery * s, erz * s
-        vx, vy, vz, wx, wy, wz = twist_base          # into tool axes: R^T v, R^T w
-        vx, vy, vz = r00 * vx + r10 * vy + r20 * vz, r01 * vx + r11 * vy + r21 * vz, r02 * vx + r12 * vy + r22 * vz
-        wx, wy, wz = r00 * wx + r10 * wy + r20 * wz, r01 * wx + r11 * wy + r21 * wz, r02 * wx + r12 * wy + r22 * wz
-        fx, fy, fz = kx * ex - dx * vx + ffx, ky * ey - dy * vy + ffy, kz * ez - dz * vz + ffz
-        mx, my, mz = kwx * erx - dwx * wx + ffmx, kwy * ery - dwy * wy + ffmy, kwz * erz - dwz * wz + ffmz
-        self._last_wrench_tool = (fx, fy, fz, mx, my, mz)
-        wrench_base = np.array((r00 * fx + r01 * fy + r02 * fz, r10 * fx + r11 * fy + r12 * fz,
-                                r20 * fx + r21 * fy + r22 * fz, r00 * mx + r01 * my + r02 * mz,
-                                r10 * mx + r11 * my + r12 * mz, r20 * mx + r21 * my + r22 * mz))
-        # Null-space posture: N^T tau_p = tau_p - J^T (J J^T + lambda I)^-1 J tau_p, where J J^T + lambda I is
-        # symmetric positive definite (a Cholesky solve); J^T applied once to the task wrench less that part.
-        tau_posture = np.array([k_null * (p - x) - d * v for p, x, d, v in
-                                zip(self._q_posture_floats, q, self._nullspace_damping_floats, dq)])
-        jjt = _dsyrk(1.0, jac.T, 1.0, self._lambda_eye6, 1)          # the upper triangle of J J^T + lambda I
-        _, x, info = _dposv(jjt, jac.dot(tau_posture), 0, 1, 1)
+        info = _kernel.impedance_torque(self._params, q, dq, T_base_tool, jac_tool_base, twist_base, coriolis_nm,
+                                        self._tau, self._wrench_tool)
         if info != 0:
             raise np.linalg.LinAlgError(f"null-space projector: J J^T + lambda I not positive definite (info {info})")
-        wrench_base -= x
-        tau = jac.T.dot(wrench_base)
-        tau += tau_posture
-        tau += coriolis_nm
-        return tau
+        return self._tau

@@ -14,7 +14,7 @@ from enum import Enum
 
 import numpy as np
 
-from rus_service.control.vec3 import all_finite
+from rus_service.control import _kernel
 
 
 class TripReason(str, Enum):
@@ -49,8 +49,14 @@ class SafetyLimits:
     retract_distance_m: float = 0.03
 
     def __post_init__(self):
-        for name in ("workspace_min_m", "workspace_max_m", "tau_max_nm", "dtau_max_nm_per_cycle"):
-            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=float).copy())
+        for name, size in (("workspace_min_m", 3), ("workspace_max_m", 3), ("tau_max_nm", 7),
+                           ("dtau_max_nm_per_cycle", 7)):
+            value = np.asarray(getattr(self, name), dtype=float).copy()
+            if value.shape != (size,) or not np.all(np.isfinite(value)):
+                raise ValueError(f"{name} must be {size} finite numbers, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, value)
+        if np.any(self.tau_max_nm <= 0) or np.any(self.dtau_max_nm_per_cycle <= 0):
+            raise ValueError("tau_max_nm and dtau_max_nm_per_cycle must be positive")
         if np.any(self.workspace_min_m >= self.workspace_max_m):
             raise ValueError("workspace_min_m must be below workspace_max_m on every axis")
         for name in ("max_force_n", "max_tool_speed_m_s", "ft_timeout_s", "target_timeout_s",
@@ -90,7 +96,8 @@ class SafetySupervisor:
         self.q_upper = np.asarray(q_upper, dtype=float)
         self.trip: Trip | None = None
         self.max_force_since_trip_n = 0.0
-        self._tau_prev: list[float] | None = None    # the last command sent (Nm)
+        self._tau_prev = np.zeros(7)                 # the last command sent (Nm), once _has_prev
+        self._has_prev = False
         self.estop_requested = False
         # the limits as plain floats for the per-cycle checks (limits and ranges are fixed at construction)
         m = limits.joint_margin_rad
@@ -98,9 +105,8 @@ class SafetySupervisor:
         self._q_max_ok = (self.q_upper - m).tolist()
         self._workspace_min = limits.workspace_min_m.tolist()
         self._workspace_max = limits.workspace_max_m.tolist()
-        self._tau_max = limits.tau_max_nm.tolist()
-        self._tau_min = (-limits.tau_max_nm).tolist()
-        self._dtau_max = limits.dtau_max_nm_per_cycle.tolist()
+        self._torque_limits = np.concatenate((np.asarray(limits.tau_max_nm, dtype=float),
+                                              np.asarray(limits.dtau_max_nm_per_cycle, dtype=float)))
 
     @property
     def tripped(self) -> bool:
@@ -151,25 +157,15 @@ class SafetySupervisor:
         return self.trip
 
     def guard_torque(self, tau_nm: np.ndarray) -> np.ndarray:
-        """Clamp a torque command to the iiwa limits and the per-cycle rate limit; returns what goes out
-        (Nm, (7,), a fresh array)."""
-        tau = np.asarray(tau_nm, dtype=float).tolist()
-        prev = self._tau_prev
-        if not all_finite(tau):      # a broken controller output never reaches the wire
-            tau = [0.0] * 7 if prev is None else prev
-        guarded = []
-        if prev is None:
-            for t, lo, hi in zip(tau, self._tau_min, self._tau_max):
-                t = lo if t < lo else t
-                guarded.append(hi if t > hi else t)
-        else:                        # the magnitude clamp, then the rate clamp about the previous command
-            for t, lo, hi, p, d in zip(tau, self._tau_min, self._tau_max, prev, self._dtau_max):
-                t = lo if t < lo else t
-                t = hi if t > hi else t
-                t = p - d if t < p - d else t
-                guarded.append(p + d if t > p + d else t)
-        self._tau_prev = guarded
-        return np.array(guarded)
+        """Clamp a torque command to the iiwa limits and the per-cycle rate limit about the previous command
+        (compiled: `_kernel.guard_torque`); a non-finite command is replaced by the previous one (zeros
+        before the first). Returns what goes out (Nm, (7,), a fresh array)."""
+        out = np.empty(7)
+        _kernel.guard_torque(np.ascontiguousarray(tau_nm, dtype=float), self._torque_limits, self._tau_prev,
+                             self._has_prev, out)
+        self._tau_prev[:] = out
+        self._has_prev = True
+        return out
 
     def reset(self, s: SafetyInputs) -> None:
         """Clear a trip on explicit request. Refused (ValueError) while a violation persists."""
