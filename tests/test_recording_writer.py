@@ -226,6 +226,14 @@ def test_typescript_reader_counts_match(recorded):
     assert result["chunk_count"] == info["chunk_count"]
 
 
+def test_chunks_are_zstd_compressed(recorded):
+    _, _, report = recorded
+    with open(report["files"][0], "rb") as stream:
+        chunks = make_reader(stream).get_summary().chunk_indexes
+    assert chunks and {c.compression for c in chunks} == {"zstd"}
+    assert sum(c.compressed_size for c in chunks) < sum(c.uncompressed_size for c in chunks)
+
+
 # --- rotation ----------------------------------------------------------------------------------
 
 def test_rotation_by_size_gives_several_valid_files_whose_counts_add_up(tmp_path):

@@ -19,7 +19,9 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, DataEnd, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
+
+from rus_service.recording.writer import COMPRESSION
 
 _MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
@@ -142,7 +144,7 @@ def log_info(path: str | Path) -> dict:
 
 
 def log_recover(path: str | Path, out_path: str | Path) -> dict:
-    """Rewrite the complete part of a (truncated) MCAP file into a valid, indexed, LZ4-chunked file.
+    """Rewrite the complete part of a (truncated) MCAP file into a valid, indexed, zstd-chunked file.
 
     Keeps every message of every complete chunk with its log/publish time and sequence, the schemas,
     channels and metadata; returns how many messages (per topic) were kept and why reading stopped.
@@ -156,7 +158,7 @@ def log_recover(path: str | Path, out_path: str | Path) -> dict:
     channel_ids: dict[int, int] = {}
     kept: Counter[str] = Counter()
     with open(out_path, "wb") as stream:
-        writer = Writer(stream, compression=CompressionType.LZ4)
+        writer = Writer(stream, compression=COMPRESSION)
         writer.start(library="rus-service log recover")
         for record in _complete_records(path, scan):
             if isinstance(record, Schema):

@@ -1,4 +1,4 @@
-"""MCAP writer for one recording session: bus samples in, chunked LZ4 MCAP files out.
+"""MCAP writer for one recording session: bus samples in, chunked zstd MCAP files out.
 
 One `SessionWriter` turns the Zenoh samples of one robot (key expression, payload bytes, attachment
 bytes, host receive time) into MCAP messages:
@@ -48,6 +48,9 @@ from rus_service import bus_keys
 TF_TOPIC = "/tf"
 US_IMAGE_FRAME = "us_image"
 DEFAULT_CHUNK_SIZE = 1024 * 1024  # bytes of uncompressed records per chunk
+# zstd (mcap's level 3) over LZ4: on a demo session's chunks 1.7x smaller (the JSON state topics 2.6x), at
+# ~120 MB/s of one core against a recording rate of ~3 MB/s. Foxglove and @mcap/core read both.
+COMPRESSION = CompressionType.ZSTD
 _TRANSFORM_FIELD = re.compile(r"^T_([A-Za-z0-9]+)_([A-Za-z0-9_]+)$")
 _FRAME_SOURCES = ("tool_pose", "tactile_cloud", "template_registered")  # us_image: from its attachment
 _PATH_COLORS = {"path_planned": (0.2, 0.4, 1.0, 1.0), "path_mapped": (0.1, 0.8, 0.2, 1.0)}
@@ -375,7 +378,7 @@ class RotationPolicy:
 
 
 class SessionWriter:
-    """Writes the bus samples of one robot into rotated, chunked, LZ4-compressed MCAP files."""
+    """Writes the bus samples of one robot into rotated, chunked, zstd-compressed MCAP files."""
 
     def __init__(self, out_dir: str | Path, robot: str, *, prefix: str = "session",
                  chunk_size: int = DEFAULT_CHUNK_SIZE, rotation: RotationPolicy = RotationPolicy(),
@@ -407,7 +410,7 @@ class SessionWriter:
         if path.exists():
             raise ValueError(f"out_dir already holds {path.name}; use an empty directory per session")
         self._stream = open(path, "wb")
-        self._writer = Writer(self._stream, chunk_size=self._chunk_size, compression=CompressionType.LZ4)
+        self._writer = Writer(self._stream, chunk_size=self._chunk_size, compression=COMPRESSION)
         self._writer.start(library="rus-service recorder")
         self._writer.add_metadata("session", {**self._metadata, "file_index": str(len(self.files) + 1)})
         self._writer.flush()  # header and metadata reach the OS at once: even an empty killed file is MCAP

@@ -8,6 +8,7 @@ import { open } from "node:fs/promises";
 
 import { McapIndexedReader } from "@mcap/core";
 import decompressLz4 from "@foxglove/wasm-lz4";
+import zstd from "@foxglove/wasm-zstd";
 
 /** IReadable over a node file handle: random access by byte offset. */
 function fileReadable(handle) {
@@ -28,12 +29,14 @@ function fileReadable(handle) {
 
 async function countMessages(path) {
   await decompressLz4.isLoaded;
+  await zstd.isLoaded;
   const handle = await open(path, "r");
   try {
     const reader = await McapIndexedReader.Initialize({
       readable: fileReadable(handle),
       decompressHandlers: {
-        lz4: (buffer, decompressedSize) => decompressLz4(buffer, Number(decompressedSize)),
+        lz4: (buffer, decompressedSize) => decompressLz4(buffer, Number(decompressedSize)),   // logs before zstd
+        zstd: (buffer, decompressedSize) => zstd.decompress(buffer, Number(decompressedSize)),
       },
     });
     const counts = {};
