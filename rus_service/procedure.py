@@ -50,6 +50,7 @@ FAN_MIN_RUN = 3                # frames that confirm a view before a transition 
 # (the template's TARGET_BAND_M, from frames without indentation, would cut the top off). Where the
 # pleural line lies deeper than the band's top, what lies above it is not the target (reject_band_top).
 US_TARGET_BAND_M = (10e-3, TARGET_BAND_M[1])
+MIN_BAND_COS_TILT = 0.5        # tilted_band: no deeper band top than for a 60 deg tilt (the fan tilts 33..38)
 FAN_MOVE_FRACTIONS = (-0.4, -0.05, 0.3, 0.65, 1.0)   # of L_adj: where the fan motion tilts (see fan_moves)
 VIEW_LIMIT_MARGIN_M = 1.0e-3   # outline pixels this close to where the view ends are not the target's
                                # (the segmentation's 0.4 mm smoothing blurs the edge of a shadow)
@@ -421,7 +422,8 @@ class ScanProcedure:
         run.core.set_gains(scan_gains(self.options.force_n), blend_s=0.3)
         run.run(Dwell(T_contact, 0.8, run.t_s), max_s=2.0)
         sweep = Sweep(T_contact, direction, length, US_SPEED_M_S)
-        trigger = FanMotionTrigger(FAN_MIN_RUN)
+        schedule = FanSchedule(FAN_MIN_RUN)
+        last_target = None                 # the newest frame's segmentation that found the target
         cycles = 0
         T = T_contact
         while sweep.outcome is None:
@@ -431,10 +433,14 @@ class ScanProcedure:
             cycles += 1
             if cycles % BMODE_PERIOD_CYCLES:
                 continue
-            view, centroid = self._capture()
-            transition = trigger.update(view)
-            if transition is not None:
-                self._fan_motion(transition, direction, centroid)
+            fv = self._capture()
+            if fv.target.found:
+                last_target = fv.target
+            for leaving_bone, T_at in schedule.update(fv.view, run.core.controller.T_base_tool_d):
+                if T_at is None:
+                    self._fan_motion(leaving_bone, direction, last_target)
+                else:
+                    self._late_fan_motion(T_at, leaving_bone, direction, last_target)
             self.options.on_progress(ScanState.US_SCAN.value, sweep.progress, "scanning")
         run.core.set_gains(hold_gains(), blend_s=0.3)
         T_end = run.observation().T_base_tool
@@ -443,32 +449,48 @@ class ScanProcedure:
         run.run(LinearMove(T_end, T_up), max_s=10.0)
 
     def _capture(self):
+        """Grab, classify and record the newest frame (search band along its beam, see tilted_band);
+        returns its FrameView."""
         seq, t_s, image, T_base_probe = self.devices.bmode_frame()
-        fv = classify_frame_view(image, self.devices.pixel_spacing_m, target_band_m=US_TARGET_BAND_M,
+        band = tilted_band(US_TARGET_BAND_M, -T_base_probe[:3, 2] @ self._n_out)
+        fv = classify_frame_view(image, self.devices.pixel_spacing_m, target_band_m=band,
                                  min_target_height_m=TARGET_MIN_HEIGHT_M, reject_band_top=True)
-        seg = fv.target
-        view = fv.view
-        self.result.frames.append((t_s, T_base_probe, view.value, seg, fv.unseen_columns))
+        self.result.frames.append((t_s, T_base_probe, fv.view.value, fv.target, fv.unseen_columns))
         self.options.on_data("us_image", {"image": image, "seq": seq, "t_s": t_s, "T_base_image": T_base_probe})
-        return view, (seg.centroid_px if seg.found else None)
+        return fv
 
-    def _fan_motion(self, transition, direction: np.ndarray, centroid_px) -> None:
+    def _late_fan_motion(self, T_at: np.ndarray, leaving_bone: bool, direction: np.ndarray, target) -> None:
+        """A fan motion at an edge passed earlier (commanded pose T_at on the path): slide back to it along
+        the path, fan there, slide forward to where the sweep is; the sweep then continues."""
+        run = self.runner
+        T_here = run.core.controller.T_base_tool_d
+        back_m = float((T_here[:3, 3] - T_at[:3, 3]) @ direction / np.linalg.norm(direction))
+        if back_m > 0:
+            run.run(Sweep(T_here, -direction, back_m, US_SPEED_M_S * 2), max_s=30.0)
+        self._fan_motion(leaving_bone, direction, target)
+        if back_m > 0:
+            run.run(Sweep(run.core.controller.T_base_tool_d, direction, back_m, US_SPEED_M_S * 2), max_s=30.0)
+
+    def _fan_motion(self, leaving_bone: bool, direction: np.ndarray, target) -> None:
         """Seed paper Sec. III-D-2: move by L_adj into the gap, tilt by theta (Eq. 5) towards the hidden
         target, image, tilt back and return; the sweep then continues from where it was.
 
         The tilt is made from five positions around the transition, the last L_adj into the gap
         (the paper's): a rib crosses the 40 mm aperture obliquely, so its shadow leaves (or reaches)
         the target over 10-20 mm of path, and one tilt reaches under the rib only where its edge
-        lies about 8 mm behind the probe (see fan_moves)."""
-        leaving_bone = transition.from_view == View.BONE      # the hidden part lies behind: move on, look back
-        l_adj = self.options.fan_l_adj_m if leaving_bone else -self.options.fan_l_adj_m
-        c_h_px = centroid_px[1] if centroid_px is not None else self.template.target_depth_m / self.devices.pixel_spacing_m
+        lies about 8 mm behind the probe (see fan_moves). theta is Eq. 5 for the top of the target
+        in the newest frame that showed it (the paper's "nearest intercostal space"; see
+        fan_tilt_depth_px); every fan of the FanSchedule follows one."""
+        l_adj = self.options.fan_l_adj_m if leaving_bone else -self.options.fan_l_adj_m   # leaving: look back
+        c_h_px = (fan_tilt_depth_px(target.mask) if target is not None      # every fan follows a target frame;
+                  else self.template.target_depth_m / self.devices.pixel_spacing_m)   # else the plan's depth
         theta = fan_tilt_angle(l_adj, c_h_px, self.devices.pixel_spacing_m)
         T_transition = self.runner.core.controller.T_base_tool_d      # the sweep's commanded pose
         for move_m in fan_moves(l_adj):
             self._tilt_and_image(T_transition, direction, move_m, l_adj, theta)
+        edge = ("bone", "window") if leaving_bone else ("window", "bone")
         self.result.fan_motions.append({"t_s": self.runner.t_s, "l_adj_m": l_adj, "theta_rad": float(theta),
-                                        "from": transition.from_view.value, "to": transition.to_view.value})
+                                        "from": edge[0], "to": edge[1]})
 
     def _tilt_and_image(self, T_transition: np.ndarray, direction: np.ndarray, move_m: float, l_adj: float,
                         theta: float) -> None:
@@ -507,12 +529,100 @@ class ScanProcedure:
         return self.runner.runner.q()
 
 
+def bone_or_window(view: View) -> View:
+    """BONE, else TARGET for every frame between ribs (the intercostal window), whether it shows the
+    target or not: the view that finds the edges of the ribs."""
+    return View.BONE if View(view) is View.BONE else View.TARGET
+
+
+class FanSchedule:
+    """Which fan motions the sweep makes, decided online from the frames' views.
+
+    The paper fans at every bone <-> target transition (Sec. III-D-2): leaving a rib into a window
+    (gap) that shows the target, looking back, and reaching a rib from one, looking forward. An end of
+    the target can also lie under a rib whose other window shows no target (phantom C: its caudal
+    tip under the first rib the path meets, seen only by a forward tilt from the window before it;
+    Hausdorff 5.4-6.0 mm without that fan), so every edge of a rib beside a window that shows the
+    target gets one:
+    * an exit (bone -> window) when the window after the rib shows the target or the one before did
+      (one look-back fan per exit);
+    * an entry (window -> bone) when the window before shows the target; when only the window after
+      the rib does, that is known at the rib's exit, and the entry's fan is made then, late, from the
+      pose stored at the entry.
+    """
+
+    def __init__(self, min_run: int):
+        self._paper = FanMotionTrigger(min_run)    # bone <-> target
+        self._edges = FanMotionTrigger(min_run)    # bone <-> window
+        self._entry = None                         # commanded pose at the current rib's entry
+        self._target_before = False                # the window before the current rib showed the target
+        self._target_now = False                   # the current window shows the target
+        self._exit_done = False                    # the current rib's exit had its fan
+
+    def update(self, view: View | str, T_commanded: np.ndarray) -> list[tuple[bool, np.ndarray | None]]:
+        """The fans due after a frame of `view`, taken at the sweep's commanded pose T_commanded (base
+        frame): (leaving_bone, pose) each, leaving_bone True to look back; pose None: here, else the
+        earlier pose on the path to fan from."""
+        view = View(view)
+        edge = self._edges.update(bone_or_window(view))
+        paper = self._paper.update(view)
+        if edge is not None and edge.to_view is View.BONE:
+            self._entry, self._target_before = T_commanded, self._target_now
+            self._target_now = self._exit_done = False
+        self._target_now |= view is View.TARGET
+        fans = []
+        if edge is not None and edge.to_view is not View.BONE and self._target_before:
+            fans.append((True, None))
+            self._exit_done = True
+        if paper is not None and paper.to_view is View.BONE:
+            fans.append((False, None))
+        elif paper is not None and not self._exit_done:
+            fans.append((True, None))
+            self._exit_done = True
+            if not self._target_before and self._entry is not None:
+                fans.append((False, self._entry))
+        return fans
+
+
+def tilted_band(band_m: tuple[float, float], cos_tilt: float) -> tuple[float, float]:
+    """The target search band (top, bottom: depth along the beam, m) of a frame whose beam is tilted
+    from the untilted scan's (cos_tilt = its cosine, e.g. -z_probe . n_out).
+
+    band_m is set for the untilted probe: its top lies just below the pleural line. A beam tilted by
+    a reaches the same depth under the skin only after 1/cos(a) of its length, so the pleural line and
+    the bright tissue above it lie that much deeper in the image: with the band's top left where it
+    was, that tissue falls into the band (rows 10..13 mm of fan frames at 20..28 deg), where the
+    segmentation's contrast test counts it as the target's background and rejects a correctly found
+    target (contrast 3.0..3.5 < 4 at IoU 0.87..0.91 with the visible target). So the top moves down
+    by 1/cos(a) (at most 1/MIN_BAND_COS_TILT); the bottom, the image's depth, stays."""
+    if not np.isfinite(cos_tilt):
+        raise ValueError(f"cos_tilt: {cos_tilt} is not finite")
+    top, bottom = band_m
+    return min(top / max(cos_tilt, MIN_BAND_COS_TILT), bottom), bottom
+
+
+def fan_tilt_depth_px(target_mask: np.ndarray) -> float:
+    """c_h for Eq. 5, pixels: the depth of the top of the segmented target (its shallowest row's centre).
+
+    Over a tilt from 0 to Eq. 5's theta, taken L_adj away from the transition and imaging all the way,
+    the beam's centre line meets the line below the transition's contact at every depth from c_h
+    down; with the paper's centroid depth the target's upper half is never met there, and the tilt
+    ends at about 29 deg (c_h about 17.6 mm in the pressed image), so the parts of the target under a
+    rib that only a steeper beam reaches past the rib's lower corner stay unseen (4.9-5.0 mm
+    Hausdorff on phantom C, seeds 0 and 1). The top gives 33-38 deg."""
+    rows = np.flatnonzero(np.asarray(target_mask, dtype=bool).any(axis=1))
+    if not len(rows):
+        raise ValueError("target_mask: empty, the target's top is undefined")
+    return float(rows[0] + 0.5)
+
+
 def fan_moves(l_adj_m: float) -> tuple[float, ...]:
     """Where a fan motion tilts, as moves along the scan direction from the transition pose (m, signed):
     from 0.4 L_adj back over the rib to L_adj into the gap, 0.35 L_adj (3.5 mm) apart.
 
-    A tilt by theta (Eq. 5, about 27 deg) sees furthest under a rib when the probe stands about
-    16 mm x tan(theta) ~ 8 mm from the rib's edge (the beam just passes under the rib's lower corner).
+    Frames are taken all through a tilt, so every angle up to theta (Eq. 5, 33..38 deg) is imaged; a
+    beam at angle a sees furthest under a rib when the probe stands about 16 mm x tan(a) from the
+    rib's edge (8 mm at 27 deg, 12 mm at 37 deg: the beam just passes under the rib's lower corner).
     An oblique rib's edge crosses the target's width over about 12 mm of path, and the confirmed
     transition comes when most of it has been passed (leaving) or reached (approaching); the tilts
     put the probe within about 2 mm of that distance from every part of the edge (a tilt's reach
