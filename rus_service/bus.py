@@ -15,8 +15,9 @@ import math
 import os
 import re
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any, Callable, Mapping
+from typing import Any, Callable
 
 import numpy as np
 import zenoh
@@ -253,16 +254,59 @@ class TopicPublisher:
         self._pub = session.declare_publisher(self.key, encoding=zenoh.Encoding.APPLICATION_JSON,
                                               congestion_control=congestion)
 
-    def publish(self, msg: Mapping[str, Any]) -> bool:
-        """Publish one message (must hold `t_s`; `stamp_ns` is added). False if the rate limit dropped it."""
+    def encode(self, msg: Mapping[str, Any]) -> bytes | None:
+        """The payload of one message (must hold `t_s`; `stamp_ns` is added), or None if the rate limit drops it."""
         payload = encode_json(_stamped(msg, self.topic))
         if self._limiter is not None and not self._limiter.allow():
+            return None
+        return payload
+
+    def put(self, payload: bytes) -> None:
+        """Send a payload made by `encode`."""
+        self._pub.put(payload)
+
+    def publish(self, msg: Mapping[str, Any]) -> bool:
+        """Publish one message (must hold `t_s`; `stamp_ns` is added). False if the rate limit dropped it."""
+        payload = self.encode(msg)
+        if payload is None:
             return False
         self._pub.put(payload)
         return True
 
     def close(self) -> None:
         self._pub.undeclare()
+
+
+class DeferredPublisher:
+    """Holds a hot loop's messages until the loop has time to put them.
+
+    A put wakes Zenoh's transmit thread, and on a busy CPU the woken thread (and the subscribers it wakes)
+    run before the putting thread gets the CPU back: on the 2-CPU VM, beside a busy-polling real-time
+    process, that cost the daemon's session thread hundreds of microseconds per put. `submit(items)`
+    encodes a batch of (TopicPublisher, message) pairs (a bad message raises there; `stamp_ns` is the
+    submission time) and queues it; `flush()` puts everything queued, in order, and is called where the
+    loop would otherwise only wait (in a lock-step simulation: while the robot waits for the real-time
+    process's answer), or right after `submit` where there is no such moment. One thread uses it.
+    """
+
+    def __init__(self) -> None:
+        self._queued: list[tuple[TopicPublisher, bytes]] = []
+
+    def submit(self, items: list[tuple[TopicPublisher, Mapping[str, Any]]]) -> None:
+        """Encode and queue messages (see the class docstring); ValueError if one is not finite JSON."""
+        queued = self._queued
+        for pub, msg in items:
+            payload = pub.encode(msg)
+            if payload is not None:
+                queued.append((pub, payload))
+
+    def flush(self) -> None:
+        """Put what is queued."""
+        if not self._queued:
+            return
+        queued, self._queued = self._queued, []
+        for pub, payload in queued:
+            pub.put(payload)
 
 
 class UsImagePublisher:

@@ -3,10 +3,12 @@
 It owns one Zenoh session (embedded, peer mode: no router needed), declares the liveliness token,
 answers the RPC of `docs/interfaces.md` (rpc.RpcServer), publishes the robot state, the scan state and
 progress, clouds, paths, ultrasound frames and events, starts the MCAP recorder in its own process,
-and runs each scan session (`procedure.ScanProcedure`) in a worker thread. The e-stop key stops the
-robot from Zenoh's receive thread at once. systemd: READY=1 once serving, WATCHDOG=1 from the
-application loop (the same loop that publishes the heartbeat), STOPPING=1 on SIGTERM, after which a
-running session is aborted (safe retract) and the logs are closed.
+and runs each scan session (`procedure.ScanProcedure`) in a worker thread (its robot state and control
+batches go through a `bus.DeferredPublisher`, put while a lock-step robot waits for the real-time
+process, else at once). The e-stop key stops the robot from Zenoh's receive thread at once. systemd:
+READY=1 once serving, WATCHDOG=1 from the application loop (the same loop that publishes the
+heartbeat), STOPPING=1 on SIGTERM, after which a running session is aborted (safe retract) and the
+logs are closed.
 
 Simulation (`--sim`): each session builds the simulated cell with the phantom of `[sim]` at a seeded
 random pose and drives it in lock-step. With `[sim] transport = "wire"` (the default) the cell sits
@@ -35,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rus_service.bus import (Heartbeat, TopicPublisher, UsImagePublisher, declare_alive, open_session,
-                             subscribe_estop)
+from rus_service.bus import (DeferredPublisher, Heartbeat, TopicPublisher, UsImagePublisher, declare_alive,
+                             open_session, subscribe_estop)
 from rus_service.config import Config
 from rus_service.procedure import ScanProcedure, SessionFault, SessionOptions
 from rus_service.rpc import TUNABLE_PARAMS, InvalidState, OperationProgress, RpcServer
@@ -92,6 +94,8 @@ class Daemon:
         self.pubs = {t: pub(t) for t in ("joints", "tool_pose", "wrench", "safety", "control", "scan_state",
                                          "tactile_cloud", "template_registered", "path_planned", "path_mapped",
                                          "events")}
+        self.state_publisher = DeferredPublisher()     # the session thread's 100 Hz state and control batches
+        self._flush_at_submit = True    # False while a lock-step wire robot flushes it (see _sim_session)
         self.us_pub = UsImagePublisher(self.session, self.robot, max_rate_hz=config.publish.image_rate_hz)
         self.progress_pub = TopicPublisher(self.session, self.robot, "scan_progress")
         self._progress: OperationProgress | None = None     # the running session's operation
@@ -153,6 +157,7 @@ class Daemon:
         self._tool_confirmed.set()
         if self.worker is not None:
             self.worker.join(timeout=60.0)
+        self.state_publisher.flush()
         self._close_wire()
         self._close_hardware()
         if self.rt is not None:
@@ -215,24 +220,34 @@ class Daemon:
         b.setdefault("q_rad", []).append(np.asarray(snap.q).tolist())
         b.setdefault("wrench_tool", []).append(out.wrench_tool.tolist())
         b.setdefault("tau_commanded_nm", []).append(out.tau_nm.tolist())
+        batch = []
         if self._cycle % CONTROL_BATCH_CYCLES == 0:
-            self.pubs["control"].publish({"t_s": snap.t_s, **b})
+            batch.append((self.pubs["control"], {"t_s": snap.t_s, **b}))
             self._control_batch = {}
-        if self._cycle % STATE_EVERY_CYCLES:
-            return
+        if self._cycle % STATE_EVERY_CYCLES == 0:
+            batch += self._state_messages(snap, out)
+        if batch:
+            self.state_publisher.submit(batch)
+            if self._flush_at_submit:
+                self.state_publisher.flush()
+
+    def _state_messages(self, snap, out) -> list:
+        """(publisher, message) of joints, tool_pose, wrench and safety for one cycle."""
         t = snap.t_s
-        self.pubs["joints"].publish({"t_s": t, "q_rad": np.asarray(snap.q).tolist(),
-                                     "tau_measured_nm": np.asarray(snap.tau_measured).tolist(),
-                                     "tau_commanded_nm": out.tau_nm.tolist()})
-        self.pubs["tool_pose"].publish({"t_s": t, "T_base_tool": out.T_base_tool.tolist(), "frame": "base",
-                                        "child_frame": "tool", "tool": self.tool})
-        self.pubs["wrench"].publish({"t_s": t, "wrench_tool": out.wrench_tool.tolist()})
         sup = self.procedure.runner.core.supervisor if self.procedure else None
         trip = sup.trip if sup else None
-        self.pubs["safety"].publish({"t_s": t, "tripped": trip is not None,
-                                     "reason": trip.reason.value if trip else None,
-                                     "detail": trip.detail if trip else "",
-                                     "limits": {"max_force_n": sup.limits.max_force_n} if sup else {}})
+        pubs = self.pubs
+        return [
+            (pubs["joints"], {"t_s": t, "q_rad": np.asarray(snap.q).tolist(),
+                              "tau_measured_nm": np.asarray(snap.tau_measured).tolist(),
+                              "tau_commanded_nm": out.tau_nm.tolist()}),
+            (pubs["tool_pose"], {"t_s": t, "T_base_tool": out.T_base_tool.tolist(), "frame": "base",
+                                 "child_frame": "tool", "tool": self.tool}),
+            (pubs["wrench"], {"t_s": t, "wrench_tool": out.wrench_tool.tolist()}),
+            (pubs["safety"], {"t_s": t, "tripped": trip is not None, "reason": trip.reason.value if trip else None,
+                              "detail": trip.detail if trip else "",
+                              "limits": {"max_force_n": sup.limits.max_force_n} if sup else {}}),
+        ]
 
     # --- e-stop -------------------------------------------------------------------------------------
 
@@ -450,6 +465,7 @@ class Daemon:
     def _sim_session(self, seed: int, random_pose: bool):
         """(cell, runner, devices) of a new simulated session (see the module docstring)."""
         sim = self.config.sim
+        self._flush_at_submit = True
         if sim.transport == "inprocess":
             from sim_backend.sim_session import build_sim_session
 
@@ -459,6 +475,9 @@ class Daemon:
         self._close_wire()
         self.wire = build_wire_session(sim.phantom, seed, random_pose, fri_version=self.config.fri.version,
                                        busy_poll=sim.rt_busy_poll)
+        # the robot waits for the real-time process's answer every cycle: the state is put then
+        self.wire.robot.fri.while_waiting = self.state_publisher.flush
+        self._flush_at_submit = False
         return self.wire.cell, self.wire.runner, self.wire.devices
 
     def _run_session(self, session_dir: Path, corners, lines: int, seed: int, random_pose: bool) -> None:
@@ -479,6 +498,7 @@ class Daemon:
             self.procedure = ScanProcedure(runner, devices, self.template, self.sm, options,
                                            classifier=load_shipped_classifier())
             result = self.procedure.run()
+            self.state_publisher.flush()
             from rus_service.report import truth_from_phantom, write_session_report
 
             # metrics against the truth exist in simulation only

@@ -43,6 +43,7 @@ import threading
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import pinocchio as pin
@@ -287,6 +288,7 @@ class FriEmulator:
         self._monitoring = self._protocol.monitoring_message()
         # FRI 2.x also reports the measured flange pose; the flange does not depend on the tool
         self._flange_model = RobotModel("indenter") if version.startswith("2.") else None
+        self._flange_id = self._flange_model.model.getFrameId("flange") if self._flange_model is not None else None
         self._command = self._protocol.command_message()
 
         self._lock = threading.RLock()
@@ -318,6 +320,8 @@ class FriEmulator:
         self._torque_in_force = np.zeros(NUMBER_OF_JOINTS)
         self._next_send_ns: int | None = None
         self.last_monitoring_bytes = 0          # size of the last monitoring datagram built
+        # lock-step: called once a cycle while the emulator waits for the answer (the caller's spare time)
+        self.while_waiting: Callable[[], None] | None = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -534,12 +538,13 @@ class FriEmulator:
         robot.operationMode = OperationMode.AUTOMATIC_MODE
         robot.controlMode = self._control_mode
         monitor = message.monitorData
-        monitor.measuredJointPosition.value.extend(np.asarray(snapshot.q, dtype=float).tolist())
+        q = np.asarray(snapshot.q, dtype=np.float64)
+        monitor.measuredJointPosition.value.extend(q.tolist())
         monitor.measuredTorque.value.extend(np.asarray(snapshot.tau_measured, dtype=float).tolist())
         if self._protocol.echoes_commanded_position:
             monitor.commandedJointPosition.value.extend(self._q_target.tolist())
         if self._flange_model is not None:
-            _fill_measured_cartesian_pose(monitor, self._flange_model, snapshot.q)
+            _fill_measured_cartesian_pose(monitor, self._flange_model, self._flange_id, q)
         monitor.commandedTorque.value.extend(np.asarray(snapshot.tau_commanded, dtype=float).tolist())
         monitor.externalTorque.value.extend(np.asarray(snapshot.tau_ext, dtype=float).tolist())
         robot_ns = self._epoch_ns + int(round(snapshot.t_s * 1e9))
@@ -566,12 +571,14 @@ class FriEmulator:
                 self._process_answer(datagram, time.monotonic_ns())
 
     def _collect_lockstep(self) -> None:
-        """Wait for this cycle's answer: busy-wait the first `answer_spin_fraction` of a period (a client on
-        loopback answers within it, and a sleeping thread may wait for a time slice on a loaded host before
-        it wakes), then sleep in select() until the answer timeout."""
+        """Wait for this cycle's answer: run `while_waiting` (if set), busy-wait the first `answer_spin_fraction`
+        of a period (a client on loopback answers within it, and a sleeping thread may wait for a time slice
+        on a loaded host before it wakes), then sleep in select() until the answer timeout."""
         now_ns = time.monotonic_ns()
         deadline_ns = now_ns + self._answer_timeout_ns
         spin_until_ns = now_ns + int(self._answer_spin_fraction * self._period_ns)
+        if self.while_waiting is not None:
+            self.while_waiting()
         while True:
             self._receive_waiting()
             if not self._answer_due_this_cycle():
@@ -761,14 +768,16 @@ class FriEmulator:
         self.close()
 
 
-def _fill_measured_cartesian_pose(monitor, model: RobotModel, q) -> None:
+def _fill_measured_cartesian_pose(monitor, model: RobotModel, flange_id: int, q: np.ndarray) -> None:
     """monitorData.measuredCartesianPose (T_base_flange: x, y, z in mm, qw, qx, qy, qz) and
-    measuredRedundancyInformation (E1: the A3 angle, rad) of FRI 2.x."""
-    T_base_flange = model.T_base_frame(q, "flange")
-    rotation = pin.Quaternion(T_base_flange[:3, :3])
+    measuredRedundancyInformation (E1: the A3 angle, rad) of FRI 2.x; q: (7,) float array, rad.
+    One pinocchio pass straight to position + quaternion (the RobotModel helpers and pin.Quaternion
+    of a numpy matrix cost several times more on this per-cycle path; the values are the same)."""
+    pin.forwardKinematics(model.model, model.data, q)
+    x, y, z, qx, qy, qz, qw = pin.SE3ToXYZQUAT(pin.updateFramePlacement(model.model, model.data, flange_id)).tolist()
     pose = monitor.measuredCartesianPose
     pose.name = "flange"
-    pose.element.extend([*(T_base_flange[:3, 3] * 1e3).tolist(), rotation.w, rotation.x, rotation.y, rotation.z])
+    pose.element.extend([x * 1e3, y * 1e3, z * 1e3, qw, qx, qy, qz])
     redundancy = monitor.measuredRedundancyInformation
     redundancy.strategy = RedundancyStrategy.E1
     redundancy.value = float(q[2])

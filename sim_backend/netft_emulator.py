@@ -26,6 +26,7 @@ next N requests are lost), `config_fault` ("missing" -> 404, "malformed" -> brok
 from __future__ import annotations
 
 import http.server
+import math
 import select
 import socket
 import socketserver
@@ -95,9 +96,10 @@ class NetFTEmulator:
         self.buffer_size = buffer_size
         self.user_filter = user_filter
         self.realtime = realtime
-        self._counts_per_si = np.array(
-            [counts_per_force / unit_to_si(force_unit, "scfgfu")] * 3
-            + [counts_per_torque / unit_to_si(torque_unit, "scfgtu")] * 3)
+        # counts per N / Nm of the six channels, plain floats (the per-record arithmetic is done on floats:
+        # cheaper than numpy at this size, and round() rounds half to even like np.rint)
+        self._counts_per_si = ((counts_per_force / unit_to_si(force_unit, "scfgfu"),) * 3
+                               + (counts_per_torque / unit_to_si(torque_unit, "scfgtu"),) * 3)
 
         # knobs (set directly by tests)
         self.status_word = 0
@@ -112,7 +114,7 @@ class NetFTEmulator:
         self._remaining: int | None = None
         self._rdt_sequence = 0
         self._last_ft_sequence = 0
-        self._bias_counts = np.zeros(6, dtype=np.int64)
+        self._bias_counts = (0,) * 6
         self._latched = False
         self._drop = 0
         self._stall = 0
@@ -222,12 +224,16 @@ class NetFTEmulator:
         self.close()
 
     # -- RDT ------------------------------------------------------------------------------------
-    def _raw_counts(self) -> tuple[np.ndarray, int, bool]:
+    def _raw_counts(self) -> tuple[list[int], int, bool]:
+        """(the six channels in counts, before bias; ft_sequence; saturated) of the backend's reading."""
         reading = self.backend.ft_reading()
         wrench = np.asarray(reading.wrench, dtype=np.float64)
         if wrench.shape != (6,):
             raise ValueError(f"FTReading.wrench must have shape (6,), got {wrench.shape}")
-        counts = np.rint(wrench * self._counts_per_si).astype(np.int64)
+        values = wrench.tolist()
+        if not math.isfinite(sum(values)):          # NaN and inf propagate through the sum
+            raise ValueError(f"FTReading.wrench must be finite, got {values!r}")
+        counts = [round(w * c) for w, c in zip(values, self._counts_per_si)]
         return counts, int(reading.ft_sequence) & 0xFFFFFFFF, bool(reading.saturated)
 
     def _record(self) -> bytes:
@@ -242,8 +248,8 @@ class NetFTEmulator:
         if saturated or self.saturate:
             status |= RDT_STATUS_ERROR_SUMMARY | RDT_STATUS_SATURATION
         self._rdt_sequence = (self._rdt_sequence + 1) & 0xFFFFFFFF
-        values = np.clip(counts - self._bias_counts, I32_MIN, I32_MAX)
-        return RDT_RECORD.pack(self._rdt_sequence, ft_sequence, status & 0xFFFFFFFF, *(int(v) for v in values))
+        values = [min(max(c - b, I32_MIN), I32_MAX) for c, b in zip(counts, self._bias_counts)]
+        return RDT_RECORD.pack(self._rdt_sequence, ft_sequence, status & 0xFFFFFFFF, *values)
 
     def _produce_datagram(self) -> bool:
         """Build one datagram and send it (subject to the knobs). False if not streaming."""
