@@ -294,15 +294,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, OSError) as exc:
-        if isinstance(exc, (ConnectionError, TimeoutError)):
-            print(f"rus: failed: {exc}", file=sys.stderr)
-            return 1
-        print(f"rus: error: {exc}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:
+    except (RuntimeError, ConnectionError, TimeoutError) as exc:
         print(f"rus: failed: {exc}", file=sys.stderr)
         return 1
+    except (ValueError, OSError) as exc:
+        print(f"rus: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

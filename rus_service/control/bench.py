@@ -212,8 +212,6 @@ def run_control_bench(seconds: float = 30.0, reference_seconds: float | None = N
     if not (isinstance(reference_seconds, (int, float)) and math.isfinite(reference_seconds)
             and 0 < reference_seconds <= 3600):
         raise ValueError(f"reference_seconds must be in (0, 3600], got {reference_seconds!r}")
-    if schedule not in SCHEDULES:
-        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
     control = run_loop_measurement("control", float(seconds), load, schedule)
     reference = run_loop_measurement("reference", float(reference_seconds), load, schedule)
     result = dict(control)

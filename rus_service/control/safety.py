@@ -105,8 +105,7 @@ class SafetySupervisor:
         self._q_max_ok = (self.q_upper - m).tolist()
         self._workspace_min = limits.workspace_min_m.tolist()
         self._workspace_max = limits.workspace_max_m.tolist()
-        self._torque_limits = np.concatenate((np.asarray(limits.tau_max_nm, dtype=float),
-                                              np.asarray(limits.dtau_max_nm_per_cycle, dtype=float)))
+        self._torque_limits = np.concatenate((limits.tau_max_nm, limits.dtau_max_nm_per_cycle))   # float arrays
 
     @property
     def tripped(self) -> bool:
