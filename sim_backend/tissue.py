@@ -43,11 +43,11 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 from scipy.optimize import brentq
 
+from sim_backend import _contact
 from sim_backend.phantom import Phantom, TissueLaw
 
 EPS_LINEAR_FROM = 1.5                     # strain beyond which the law continues linearly
@@ -179,23 +179,6 @@ def indenter_static_depth(phantom: Phantom, x: float, y: float, force_n: float, 
     return brentq(excess, 1e-12, hi, xtol=1e-10)
 
 
-@lru_cache(maxsize=8)
-def _face_grid(na: int, ne: int) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 1) cell-centre coordinates of an na x ne grid over the unit face [-1/2, 1/2]^2 (aperture, elevation)."""
-    a, e = np.meshgrid((np.arange(na) + 0.5) / na - 0.5, (np.arange(ne) + 0.5) / ne - 0.5, indexing="ij")
-    a, e = a.reshape(-1, 1), e.reshape(-1, 1)
-    a.setflags(write=False)
-    e.setflags(write=False)
-    return a, e
-
-
-def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (..., 3) arrays (np.cross is several times slower on small arrays)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
-
-
 def probe_contact(phantom: Phantom, T_phantom_probe: np.ndarray, v_probe_phantom, omega_phantom,
                   aperture_m: float, elevation_m: float, grid_points: tuple[int, int] = (17, 5),
                   friction_speed_m_s: float = FRICTION_SPEED_M_S) -> Contact:
@@ -206,6 +189,9 @@ def probe_contact(phantom: Phantom, T_phantom_probe: np.ndarray, v_probe_phantom
     in the phantom frame. The face is sampled on grid_points = (along aperture, along elevation)
     points, each carrying an equal share of the face area. Returns the force (N) and torque about the
     face centre (Nm) on the probe, and the deepest point's indentation (m).
+
+    The sum over the face points runs in the compiled kernel `sim_backend._contact.probe_contact`
+    (bilinear lookup of Phantom._grid as Phantom.contact_columns does, the law as fung_stress_array).
     """
     T = np.asarray(T_phantom_probe, dtype=float)
     if T.shape != (4, 4):
@@ -215,32 +201,15 @@ def probe_contact(phantom: Phantom, T_phantom_probe: np.ndarray, v_probe_phantom
     na, ne = grid_points
     if not all(isinstance(k, (int, np.integer)) and k >= 1 for k in (na, ne)):
         raise ValueError(f"grid_points: expected two positive integers, got {grid_points!r}")
-    centre = T[:3, 3]
-    along, across = _face_grid(na, ne)
-    r = (along * aperture_m) @ T[:3, 0][None, :] + (across * elevation_m) @ T[:3, 1][None, :]  # (N, 3) from the centre
-    p = centre + r
-    col = phantom.contact_columns(p[:, 0], p[:, 1])
-    touching = ~np.isnan(col[:, 0])
-    gx, gy = col[:, 1], col[:, 2]
-    n = np.stack([-gx, -gy, np.ones_like(gx)], axis=1) / np.sqrt(1 + gx * gx + gy * gy)[:, None]
-    depth = (col[:, 0] - p[:, 2]) * n[:, 2]
-    touching &= depth > 0
-    if not touching.any():
-        return _no_contact(centre)
-    r, n, depth, col = r[touching], n[touching], depth[touching], col[touching]
     law = phantom.spec.tissue
-    h_eff, scale = col[:, 3], col[:, 4]
-    sigma, dsigma = fung_stress_array(depth / h_eff, law)
-    v = np.asarray(v_probe_phantom, dtype=float) + _cross_rows(np.asarray(omega_phantom, dtype=float), r)
-    vn = np.einsum("ij,ij->i", v, n)
-    d_area = aperture_m * elevation_m / (na * ne)
-    fn = np.maximum(0.0, scale * (sigma - law.viscous_time_s * dsigma / h_eff * vn)) * d_area
-    vt = v - vn[:, None] * n
-    speed = np.linalg.norm(vt, axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        friction = np.where(speed > 0, law.friction_mu * fn * np.tanh(speed / friction_speed_m_s) / speed, 0.0)
-    f = fn[:, None] * n - friction[:, None] * vt
-    return Contact(True, f.sum(axis=0), _cross_rows(r, f).sum(axis=0), centre.copy(), float(depth.max()))
+    out = np.empty((2, 3))
+    depth = _contact.probe_contact(
+        phantom._grid, (phantom._half_x, phantom._half_y, phantom._grid_dx, phantom._grid_dy),
+        (law.e0_pa, law.beta, law.viscous_time_s, law.friction_mu, friction_speed_m_s),
+        np.ascontiguousarray(T), v_probe_phantom, omega_phantom, (aperture_m, elevation_m), na, ne, out)
+    if depth == 0.0:
+        return _no_contact(T[:3, 3])
+    return Contact(True, out[0], out[1], T[:3, 3].copy(), depth)
 
 
 def benchmark_contact(n_calls: int = 20000, seed: int = 0) -> dict:

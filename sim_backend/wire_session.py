@@ -13,6 +13,8 @@ tool change) runs in the thread that drives the runner.
 """
 from __future__ import annotations
 
+import os
+
 from rus_service.control.rt_process import RTConfig, RTControlHandle
 from rus_service.control.rt_runner import RTRunner
 from rus_service.control.safety import SafetyLimits
@@ -83,6 +85,12 @@ class WireSession:
     """
 
     def __init__(self, cell, limits: SafetyLimits | None = None, fri_version: str = "2.7", busy_poll: bool = False):
+        cpus = sorted(os.sched_getaffinity(0))
+        if busy_poll and len(cpus) < 2:
+            # the loop (pinned to the last of these CPUs, SCHED_FIFO) would spin on the only CPU the robot's
+            # side may use, leaving it the kernel's real-time throttling remainder: every cycle a time slice
+            raise ValueError(f"busy_poll needs a CPU for the real-time process besides this one; this process "
+                             f"may only use CPU {cpus}")
         self.cell = cell
         self.robot = SimWireRobot(cell, fri_version)
         self.handle: RTControlHandle | None = None

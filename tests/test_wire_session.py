@@ -3,6 +3,9 @@ process with the real FRI client and Net F/T driver, and `RTRunner` driving it f
 
 Robot time advances only when the runner cycles, so what is asserted does not depend on the machine's speed.
 """
+import multiprocessing
+import os
+
 import numpy as np
 import pytest
 
@@ -81,6 +84,20 @@ def test_a_busy_polling_loop_computes_the_same_session():
         busy.close()
     _, in_process, _ = build_sim_session("A", 0, random_phantom_pose=False)
     np.testing.assert_allclose(positions, _move_and_hold(in_process), atol=1e-9)
+
+
+def test_busy_polling_on_the_robot_sides_only_cpu_is_refused_before_anything_starts():
+    """A loop spinning under SCHED_FIFO on the one CPU the robot's side may use would leave that side the
+    real-time throttling remainder (about 100x slower cycles): refused with the CPUs named."""
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(allowed)})
+    try:
+        before = set(multiprocessing.active_children())
+        with pytest.raises(ValueError, match=r"busy_poll needs a CPU .* only use CPU \[\d+\]"):
+            build_wire_session("A", seed=0, random_phantom_pose=False, busy_poll=True)
+        assert set(multiprocessing.active_children()) == before          # no real-time process was started
+    finally:
+        os.sched_setaffinity(0, allowed)
 
 
 def test_contact_tool_change_trip_and_reset_over_the_wire(wire_above_phantom):

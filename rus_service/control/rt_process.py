@@ -493,6 +493,11 @@ class RTState:
     termination: Termination
 
 
+_STATE_OFFSETS = STATE_LAYOUT.offsets()     # field name -> index of its first value in the record
+_STATE_COUNTERS = ("applied_target_seq", "applied_gains_seq", "applied_reset_seq", "applied_estop_seq",
+                   "applied_bias_ft_seq", "applied_tool_seq", "reset_refused", "commands_refused")   # integer counts
+
+
 class RTControlHandle:
     """Starts the real-time process and talks to it through shared memory (one thread of the parent).
 
@@ -594,25 +599,25 @@ class RTControlHandle:
 
     def state(self) -> RTState:
         self._state.fetch()
-        s = self._state.fields
-        code = int(s["trip_reason"][0])
+        record = self._state.local.copy()      # this snapshot's own copy: its arrays are views of it
+        v = record.tolist()                     # the scalars as Python floats, one conversion
+        o = _STATE_OFFSETS
+        code = int(v[o["trip_reason"]])
         return RTState(
-            cycle=int(s["cycle"][0]), t_s=float(s["t_s"][0]), t0_robot_s=float(s["t0_robot_s"][0]), session_state=SessionState(int(s["session_state"][0])),
-            fri_quality=ConnectionQuality(int(s["fri_quality"][0])), commanding=bool(s["commanding"][0]),
-            q=s["q"].copy(), tau_measured_nm=s["tau_measured_nm"].copy(), tool=TOOLS[int(s["tool_code"][0])],
-            T_base_tool=s["T_base_tool"].copy(), v_base_tool=s["v_base_tool"].copy(),
-            wrench_tool=s["wrench_tool"].copy(), tau_nm=s["tau_nm"].copy(),
-            trip=TRIP_REASON_CODES[code] if code >= 0 and s["tripped"][0] else None,
-            trip_t_s=float(s["trip_t_s"][0]), max_force_since_trip_n=float(s["max_force_since_trip_n"][0]),
-            applied_target_seq=int(s["applied_target_seq"][0]), applied_gains_seq=int(s["applied_gains_seq"][0]),
-            applied_reset_seq=int(s["applied_reset_seq"][0]), applied_estop_seq=int(s["applied_estop_seq"][0]),
-            applied_bias_ft_seq=int(s["applied_bias_ft_seq"][0]), applied_tool_seq=int(s["applied_tool_seq"][0]),
-            reset_refused=int(s["reset_refused"][0]),
-            commands_refused=int(s["commands_refused"][0]),
-            cycle_us=float(s["cycle_ns"][0]) * 1e-3, cycle_us_max=float(s["cycle_ns_max"][0]) * 1e-3,
-            compute_us=float(s["compute_ns"][0]) * 1e-3,
-            period_us=float(s["period_ns"][0]) * 1e-3, period_overruns=int(s["period_overruns"][0]),
-            ft_age_s=float(s["ft_age_s"][0]), target_age_s=float(s["target_age_s"][0]), termination=Termination(int(s["termination"][0])))
+            cycle=int(v[o["cycle"]]), t_s=v[o["t_s"]], t0_robot_s=v[o["t0_robot_s"]],
+            session_state=SessionState(int(v[o["session_state"]])),
+            fri_quality=ConnectionQuality(int(v[o["fri_quality"]])), commanding=bool(v[o["commanding"]]),
+            q=record[o["q"]:o["q"] + 7], tau_measured_nm=record[o["tau_measured_nm"]:o["tau_measured_nm"] + 7],
+            tool=TOOLS[int(v[o["tool_code"]])], T_base_tool=record[o["T_base_tool"]:o["T_base_tool"] + 16].reshape(4, 4),
+            v_base_tool=record[o["v_base_tool"]:o["v_base_tool"] + 6],
+            wrench_tool=record[o["wrench_tool"]:o["wrench_tool"] + 6], tau_nm=record[o["tau_nm"]:o["tau_nm"] + 7],
+            trip=TRIP_REASON_CODES[code] if code >= 0 and v[o["tripped"]] else None,
+            trip_t_s=v[o["trip_t_s"]], max_force_since_trip_n=v[o["max_force_since_trip_n"]],
+            **{name: int(v[o[name]]) for name in _STATE_COUNTERS},
+            cycle_us=v[o["cycle_ns"]] * 1e-3, cycle_us_max=v[o["cycle_ns_max"]] * 1e-3,
+            compute_us=v[o["compute_ns"]] * 1e-3, period_us=v[o["period_ns"]] * 1e-3,
+            period_overruns=int(v[o["period_overruns"]]), ft_age_s=v[o["ft_age_s"]], target_age_s=v[o["target_age_s"]],
+            termination=Termination(int(v[o["termination"]])))
 
     @property
     def t_s(self) -> float:

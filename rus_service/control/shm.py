@@ -57,14 +57,18 @@ class ShmLayout:
     def nbytes(self) -> int:
         return _HEADER_BYTES + 8 * self.size
 
-    def views(self, payload: np.ndarray) -> dict[str, np.ndarray]:
-        """Named views into a flat float64 array of `size` values (scalars as shape (1,))."""
+    def offsets(self) -> dict[str, int]:
+        """Index of each field's first value in the flat payload."""
         out, offset = {}, 0
         for name, shape in self.fields:
-            n = int(np.prod(shape))
-            out[name] = payload[offset:offset + n].reshape(shape)
-            offset += n
+            out[name] = offset
+            offset += int(np.prod(shape))
         return out
+
+    def views(self, payload: np.ndarray) -> dict[str, np.ndarray]:
+        """Named views into a flat float64 array of `size` values (scalars as shape (1,))."""
+        return {name: payload[offset:offset + int(np.prod(shape))].reshape(shape)
+                for (name, shape), offset in zip(self.fields, self.offsets().values())}
 
 
 class SharedRecord:

@@ -18,6 +18,8 @@ import numpy as np
 from scipy import ndimage
 
 DEFAULT_PIXEL_SPACING_M = 0.067e-3
+LIGHT_SMOOTHING_M = 0.1e-3     # Gaussian sigma of the bone and shadow detectors, m (one image for both)
+_TRUNCATE = 4.0                # ndimage.gaussian_filter's default: the kernel reaches round(4 sigma) pixels
 
 
 def _spacing(pixel_spacing_m) -> tuple[float, float]:
@@ -34,6 +36,25 @@ def _image(image: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(img)):
         raise ValueError("image: must be finite")
     return img
+
+
+def _gaussian(img: np.ndarray, smoothing_m: float, su: float, sv: float,
+              rows: tuple[int, int] | None = None, cols: tuple[int, int] | None = None) -> np.ndarray:
+    """ndimage.gaussian_filter(img, sigma=(smoothing_m / sv, smoothing_m / su))[r0:r1, c0:c1], bit for bit.
+
+    smoothing_m: sigma, m (<= 0: no smoothing, a float64 copy of the crop, as scipy); su, sv: pixel spacing, m;
+    rows, cols: (start, stop) pixel ranges kept, None = all. Only the crop widened by the kernel
+    radius round(4 sigma) is filtered: an output pixel sees no input farther than that, and where
+    the widened crop reaches the image's edge the reflected border is the image's own.
+    """
+    (r0, r1), (c0, c1) = rows or (0, img.shape[0]), cols or (0, img.shape[1])
+    if smoothing_m <= 0:
+        return np.array(img[r0:r1, c0:c1], dtype=float)
+    sigma = (smoothing_m / sv, smoothing_m / su)
+    mr, mc = (int(_TRUNCATE * float(s) + 0.5) for s in sigma)
+    a0, b0 = max(r0 - mr, 0), max(c0 - mc, 0)
+    wide = img[a0:min(r1 + mr, img.shape[0]), b0:min(c1 + mc, img.shape[1])]
+    return ndimage.gaussian_filter(wide, sigma, truncate=_TRUNCATE)[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
 
 
 def _rows(depth_band_m, n_rows: int, spacing_v: float) -> tuple[int, int]:
@@ -63,7 +84,9 @@ def pixel_to_probe(u: np.ndarray, v: np.ndarray, image_width: int,
 def otsu_threshold(values: np.ndarray, n_bins: int = 256) -> float:
     """Otsu's threshold: the level maximising the between-class variance of the histogram."""
     v = np.asarray(values, dtype=float).ravel()
-    v = v[np.isfinite(v)]
+    finite = np.isfinite(v)
+    if not finite.all():
+        v = v[finite]
     if v.size < 2 or v.min() == v.max():
         raise ValueError("values: need at least two distinct finite values")
     if n_bins < 2:
@@ -131,37 +154,51 @@ def segment_target(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
     if smoothing_m < 0 or min_area_m2 < 0 or min_contrast < 0:
         raise ValueError("smoothing_m, min_area_m2, min_contrast: must be >= 0")
     r0, r1 = _rows(depth_band_m, img.shape[0], sv)
-    search = np.zeros(img.shape, dtype=bool)
-    search[r0:r1] = True
+    searched = np.ones(img.shape[1], dtype=bool)                 # (W,) columns searched
     if exclude_columns is not None:
         cols = np.asarray(exclude_columns)
         if cols.shape != (img.shape[1],) or cols.dtype != bool:
             raise ValueError(f"exclude_columns: must be a ({img.shape[1]},) bool array")
-        search[:, cols] = False
-    smooth = ndimage.gaussian_filter(img, sigma=(smoothing_m / sv, smoothing_m / su)) if smoothing_m else img
+        searched = ~cols
     def not_found(threshold: float, contrast: float) -> TargetSegmentation:
         return TargetSegmentation(np.zeros(img.shape, dtype=bool), threshold, 0, contrast, None, None, None)
 
-    if not search.any() or np.ptp(smooth[search]) == 0:
+    if not searched.any():
         return not_found(float("nan"), 0.0)
-    threshold = otsu_threshold(smooth[search])
+    # All below works on the crop rows r0:r1, columns c0:c1 (first to last searched column): pixels
+    # outside the search region take no part, and indexing and labelling visit the search pixels in
+    # the same raster order as on the whole image, so every value is the same.
+    c0, c1 = int(np.argmax(searched)), img.shape[1] - int(np.argmax(searched[::-1]))
+    smooth = _gaussian(img, smoothing_m, su, sv, (r0, r1), (c0, c1))
+    search = np.broadcast_to(searched[c0:c1], smooth.shape)
+    values = smooth[search]
+    if np.ptp(values) == 0:
+        return not_found(float("nan"), 0.0)
+    threshold = otsu_threshold(values)
     mask = search & ((smooth > threshold) if target_brighter else (smooth <= threshold))
     labels, n = ndimage.label(mask)
     if n == 0:
         return not_found(threshold, 0.0)
-    sizes = np.bincount(labels.ravel())[1:]
     if min_height_m > 0:
         # A component's height is its tallest column: an oblique thin line spans many rows but is
         # thin in every column.
-        per_column = np.bincount((labels * img.shape[1] + np.arange(img.shape[1])).ravel(),
-                                 minlength=(n + 1) * img.shape[1]).reshape(n + 1, img.shape[1])
-        heights = per_column[1:].max(axis=1) * sv
-        sizes = np.where(heights >= min_height_m, sizes, 0)
+        w = labels.shape[1]
+        per_column = np.bincount((labels * w + np.arange(w)).ravel(),
+                                 minlength=(n + 1) * w).reshape(n + 1, w)[1:]
+        sizes = np.where(per_column.max(axis=1) * sv >= min_height_m, per_column.sum(axis=1), 0)
+    else:
+        sizes = np.bincount(labels.ravel())[1:]
     if reject_band_top:
-        sizes[np.unique(labels[r0][labels[r0] > 0]) - 1] = 0
+        sizes[np.unique(labels[0][labels[0] > 0]) - 1] = 0
     if not sizes.any():
         return not_found(threshold, 0.0)
-    largest = ndimage.binary_fill_holes(labels == int(np.argmax(sizes)) + 1) & search
+    k = int(np.argmax(sizes)) + 1
+    box = ndimage.find_objects(labels, max_label=k)[k - 1]
+    largest = np.zeros(labels.shape, dtype=bool)
+    # The holes of a component lie inside its bounding box, whose edge pixels not in it are
+    # connected to the background outside (fill_holes treats the array's border as background).
+    largest[box] = ndimage.binary_fill_holes(labels[box] == k)
+    largest &= search
     area = int(largest.sum())
     rest = smooth[search & ~largest]
     contrast = (float(abs(smooth[largest].mean() - rest.mean()) / max(rest.std(), 1e-12))
@@ -169,9 +206,11 @@ def segment_target(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
     if area * su * sv < min_area_m2 or contrast < min_contrast:
         return not_found(threshold, contrast)
     v, u = np.nonzero(largest)
-    centroid_px = np.array([u.mean(), v.mean()])
+    centroid_px = np.array([(u + c0).mean(), (v + r0).mean()])
+    full_mask = np.zeros(img.shape, dtype=bool)
+    full_mask[r0:r1, c0:c1] = largest
     return TargetSegmentation(
-        mask=largest, threshold=threshold, area_px=area, contrast=contrast, centroid_px=centroid_px,
+        mask=full_mask, threshold=threshold, area_px=area, contrast=contrast, centroid_px=centroid_px,
         centroid_mm=np.array([(centroid_px[0] + 0.5) * su, (centroid_px[1] + 0.5) * sv]) * 1e3,
         centroid_probe_m=pixel_to_probe(centroid_px[0], centroid_px[1], img.shape[1], (su, sv))[0])
 
@@ -199,7 +238,8 @@ def detect_bone_surface(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING
                         shadow_gap_m: float = 1.0e-3, shadow_depth_m: float = 5.0e-3,
                         min_peak_ratio: float = 1.3, max_shadow_ratio: float = 0.25,
                         max_shadow_to_tissue: float = 0.5, min_width_m: float = 1.5e-3,
-                        smoothing_m: float = 0.1e-3, edge_search_m: float = 1.5e-3) -> BoneSurface:
+                        smoothing_m: float = LIGHT_SMOOTHING_M, edge_search_m: float = 1.5e-3, *,
+                        smoothed: np.ndarray | None = None) -> BoneSurface:
     """Find a bright line with an acoustic shadow beneath it in each column.
 
     Levels are compared as ratios to the tissue level of the log-compressed grey image (what the
@@ -214,11 +254,13 @@ def detect_bone_surface(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING
     edge: where, going up from the peak (at most edge_search_m), the brightness falls below
     halfway between the peak and the tissue level, interpolated between pixel centres. (The echo
     starts at the interface; the peak of a 0.6 mm cortical band lies ~0.3 mm deeper.)
+    smoothed: the image already Gaussian-smoothed by smoothing_m (as ndimage.gaussian_filter, float64;
+    classify_frame_view shares it with detect_shadow_columns); None = smoothed here.
     """
     img = _image(image)
     su, sv = _spacing(pixel_spacing_m)
     r0, r1 = _rows(depth_band_m, img.shape[0], sv)
-    smooth = ndimage.gaussian_filter(img, sigma=(smoothing_m / sv, smoothing_m / su))
+    smooth = _smoothed(img, smoothing_m, su, sv, smoothed)
     smooth = ndimage.uniform_filter1d(smooth, size=max(int(round(0.5e-3 / su)), 1), axis=1)
     band = smooth[r0:r1]
     peak_rows = r0 + np.argmax(band, axis=0)
@@ -227,9 +269,11 @@ def detect_bone_surface(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING
     k = max(int(round(edge_search_m / sv)), 1)
     tissue = _tissue_level(smooth, r0, peak_rows - k)
     gap, depth = int(round(shadow_gap_m / sv)), max(int(round(shadow_depth_m / sv)), 1)
-    cumulative = np.vstack([np.zeros((1, img.shape[1])), np.cumsum(smooth, axis=0)])
     lo = np.minimum(peak_rows + gap, img.shape[0])
     hi = np.minimum(lo + depth, img.shape[0])
+    # Column sums of rows 0..r-1 (cumulative[r]), up to the deepest row used.
+    cumulative = np.zeros((int(hi.max()) + 1, img.shape[1]))
+    np.cumsum(smooth[:len(cumulative) - 1], axis=0, out=cumulative[1:])
     has_shadow_rows = hi > lo
     shadow = (cumulative[hi, cols] - cumulative[lo, cols]) / np.maximum(hi - lo, 1)
     is_bone = (has_shadow_rows & (peak >= min_peak_ratio * tissue) & (shadow <= max_shadow_ratio * peak)
@@ -254,10 +298,20 @@ def detect_bone_surface(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING
 def _tissue_level(smooth: np.ndarray, top_row: int, bottom_rows: np.ndarray, min_pixels: int = 200) -> float:
     """Median of the pixels from top_row down to bottom_rows[col] in each column (the crossed
     tissue); the median of the whole image if that is fewer than min_pixels."""
-    rows = np.arange(smooth.shape[0])[:, None]
-    above = (rows >= top_row) & (rows < bottom_rows[None, :])
-    values = smooth[above] if above.sum() >= min_pixels else smooth.ravel()
+    bottom = max(int(bottom_rows.max()), top_row)
+    above = np.arange(top_row, bottom)[:, None] < bottom_rows[None, :]      # rows top_row..bottom-1
+    values = smooth[top_row:bottom][above] if above.sum() >= min_pixels else smooth.ravel()
     return float(np.median(values))
+
+
+def _smoothed(img: np.ndarray, smoothing_m: float, su: float, sv: float,
+              smoothed: np.ndarray | None) -> np.ndarray:
+    """The whole image Gaussian-smoothed by smoothing_m (m), or `smoothed` if the caller has it."""
+    if smoothed is None:
+        return _gaussian(img, smoothing_m, su, sv)
+    if smoothed.shape != img.shape:
+        raise ValueError(f"smoothed: must have the image's shape {img.shape}")
+    return smoothed
 
 
 def bone_surface_points_from_frame(image: np.ndarray, T_base_probe: np.ndarray,
@@ -278,7 +332,8 @@ def bone_surface_points_from_frame(image: np.ndarray, T_base_probe: np.ndarray,
 
 def detect_shadow_columns(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING_M,
                           depth_band_m: tuple[float, float] | None = None, max_ratio: float = 0.25,
-                          smoothing_m: float = 0.1e-3) -> np.ndarray:
+                          smoothing_m: float = LIGHT_SMOOTHING_M, *,
+                          smoothed: np.ndarray | None = None) -> np.ndarray:
     """(W,) bool: columns in acoustic shadow over depth_band_m (m; None = the whole image).
 
     A column is shadowed when the median of its smoothed levels in the band is at most max_ratio
@@ -289,6 +344,7 @@ def detect_shadow_columns(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACI
     a band with no lit column at all is shadowed everywhere (nothing is seen). The smoothing is
     light (the median over the band already averages the speckle) so that the thin shadow of a
     rib's corner, a few columns wide, is found too.
+    smoothed: the image already smoothed by smoothing_m (see detect_bone_surface); None = smoothed here.
     """
     img = _image(image)
     su, sv = _spacing(pixel_spacing_m)
@@ -297,8 +353,11 @@ def detect_shadow_columns(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACI
     if smoothing_m < 0:
         raise ValueError("smoothing_m: must be >= 0")
     r0, r1 = _rows(depth_band_m, img.shape[0], sv)
-    smooth = ndimage.gaussian_filter(img, sigma=(smoothing_m / sv, smoothing_m / su)) if smoothing_m else img
-    level = np.median(smooth[r0:r1], axis=0)
+    if smoothed is None:
+        smooth = _gaussian(img, smoothing_m, su, sv, (r0, r1))
+    else:
+        smooth = _smoothed(img, smoothing_m, su, sv, smoothed)[r0:r1]
+    level = np.median(smooth, axis=0)
     return level <= max_ratio * np.percentile(level, 90)
 
 
@@ -335,9 +394,12 @@ def classify_frame_view(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING
     min_target_height_m, reject_band_top: see segment_target."""
     if not 0 < min_bone_fraction <= 1:
         raise ValueError("min_bone_fraction: must be in (0, 1]")
-    bone = detect_bone_surface(image, pixel_spacing_m)
-    shadow = detect_shadow_columns(image, pixel_spacing_m, depth_band_m=target_band_m)
-    target = segment_target(image, pixel_spacing_m, depth_band_m=target_band_m,
+    img = _image(image)
+    su, sv = _spacing(pixel_spacing_m)
+    light = _gaussian(img, LIGHT_SMOOTHING_M, su, sv)           # both detectors' smoothing, computed once
+    bone = detect_bone_surface(img, pixel_spacing_m, smoothed=light)
+    shadow = detect_shadow_columns(img, pixel_spacing_m, depth_band_m=target_band_m, smoothed=light)
+    target = segment_target(img, pixel_spacing_m, depth_band_m=target_band_m,
                             target_brighter=target_brighter, exclude_columns=bone.columns | shadow,
                             min_height_m=min_target_height_m, reject_band_top=reject_band_top)
     if bone.fraction >= min_bone_fraction:
