@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -175,7 +176,10 @@ def cmd_demo(args) -> int:
     if args.rt_busy_poll and args.transport != "wire":
         print("rus demo: --rt-busy-poll needs --transport wire", file=sys.stderr)
         return 2
-    return run_demo(Path(args.out), seed=args.seed, transport=args.transport, rt_busy_poll=args.rt_busy_poll)
+    busy_poll = args.rt_busy_poll
+    if busy_poll is None:           # the default: spin where the real-time process can have a CPU of its own
+        busy_poll = args.transport == "wire" and len(os.sched_getaffinity(0)) >= 2
+    return run_demo(Path(args.out), seed=args.seed, transport=args.transport, rt_busy_poll=busy_poll)
 
 
 GROUPS = {
@@ -201,10 +205,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job: a whole simulated scan session through the daemon and the client")
     p.add_argument("--out", required=True, help="output folder: report, figures, MCAP log")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--transport", choices=SIM_TRANSPORTS, default="inprocess",
-                   help="inprocess (default): the control core in the daemon, ~4 min; wire: the real-time process "
-                        "with the real FRI and Net F/T drivers against the emulators, ~18 min on 2 cores")
-    p.add_argument("--rt-busy-poll", action="store_true", help="wire: [sim] rt_busy_poll (~13 min on 2 cores)")
+    p.add_argument("--transport", choices=SIM_TRANSPORTS, default="wire",
+                   help="wire (default): the real-time process with the real FRI and Net F/T drivers against the "
+                        "cell's emulators; inprocess: the control core in the daemon (about 2.5x faster)")
+    p.add_argument("--rt-busy-poll", action=argparse.BooleanOptionalAction, default=None,
+                   help="wire: [sim] rt_busy_poll, the real-time process spins on its socket (default: on when "
+                        "this process may use two CPUs or more)")
     p.set_defaults(func=cmd_demo)
     register_client(sub)
     register_perception(groups)

@@ -47,6 +47,9 @@ from rus_service.template_bundle import TemplateBundle, build_template_bundle, l
 
 STATE_EVERY_CYCLES = 10            # joints, tool pose, wrench, safety at 100 Hz of robot time
 CONTROL_BATCH_CYCLES = 100         # the 1 kHz control data in 10 Hz batches
+# what the session thread queued is put in 20 Hz bursts: every put wakes Zenoh's transmit thread and the
+# subscribers' (the recorder's) on this host, so fewer, fuller wake-ups leave the session thread more CPU
+PUT_EVERY_CYCLES = 50
 HEARTBEAT_PERIOD_S = 0.2
 
 
@@ -228,8 +231,13 @@ class Daemon:
             batch += self._state_messages(snap, out)
         if batch:
             self.state_publisher.submit(batch)
-            if self._flush_at_submit:
-                self.state_publisher.flush()
+        if self._flush_at_submit:
+            self._put_if_due()
+
+    def _put_if_due(self) -> None:
+        """Put the queued state every PUT_EVERY_CYCLES robot cycles."""
+        if self._cycle % PUT_EVERY_CYCLES == 0:
+            self.state_publisher.flush()
 
     def _state_messages(self, snap, out) -> list:
         """(publisher, message) of joints, tool_pose, wrench and safety for one cycle."""
@@ -476,7 +484,7 @@ class Daemon:
         self.wire = build_wire_session(sim.phantom, seed, random_pose, fri_version=self.config.fri.version,
                                        busy_poll=sim.rt_busy_poll)
         # the robot waits for the real-time process's answer every cycle: the state is put then
-        self.wire.robot.fri.while_waiting = self.state_publisher.flush
+        self.wire.robot.fri.while_waiting = self._put_if_due
         self._flush_at_submit = False
         return self.wire.cell, self.wire.runner, self.wire.devices
 

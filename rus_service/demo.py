@@ -1,8 +1,9 @@
 """`rus demo --out DIR`: the main job. A whole simulated scan session, as an operator would run it.
 
 It starts `rus daemon --sim` in its own process (phantom C at a random pose, the MCAP recorder beside
-it; `transport` "inprocess" runs the control core in the daemon, "wire" the real-time process with the
-real drivers against the cell's emulators, about four times slower), joins the daemon's Zenoh session from an operator client, runs a session with live progress
+it; `transport` "wire" runs the real-time process with the real FRI client and Net F/T driver against the
+cell's emulators, busy-polling with `rt_busy_poll`; "inprocess" the control core in the daemon, about 2.5
+times faster), joins the daemon's Zenoh session from an operator client, runs a session with live progress
 (the tool change confirmed automatically), and collects into DIR: `report.json`, `report.html` and
 its figures, the MCAP log (`DIR/log/*.mcap`), the daemon's own log. The daemon is stopped with
 SIGTERM at the end, which closes the log cleanly.
@@ -42,7 +43,7 @@ def connect_when_up(cfg, daemon: subprocess.Popen, timeout_s: float):
 
 
 def run_demo(out_dir: Path, seed: int = 0, robot: str = "iiwa", connect_timeout_s: float = 60.0,
-             transport: str = "inprocess", rt_busy_poll: bool = False) -> int:
+             transport: str = "wire", rt_busy_poll: bool = True) -> int:
     from rich.console import Console
 
     from rus_service.operator_client import (SessionFailed, client_bus_config, disconnect, progress_display,

@@ -24,7 +24,8 @@ What reaches the backend (`command_torque`, on top of its own gravity compensati
 
 Timing: "lockstep" (the next message goes out as soon as the answer arrived or
 `answer_timeout_s` elapsed and the backend stepped; the measured answer latency is then the
-injected delay only, so quality is deterministic) or "realtime" (send times on a monotonic
+injected delay only, so quality is deterministic; with `step_while_waiting` the backend steps with
+the previous answer's torque while the client computes this one, see the class docstring) or "realtime" (send times on a monotonic
 schedule, select() sleep + a short busy-wait; latency = wall time from send to receipt +
 injected delay). One cycle is `send_monitoring()` then `finish_cycle()` (`run_cycle()` does
 both); `start()` / `stop()` run cycles in a thread.
@@ -225,6 +226,12 @@ class FriEmulator:
     answer_timeout_s: lock-step, how long to wait for an answer before counting a miss.
     answer_spin_fraction: the part of the period spent busy-waiting for the answer (both timings).
     robot_epoch_unix_s: robot clock at backend time 0 (default: the current Unix time).
+    step_while_waiting (lock-step, one backend step per cycle): once the monitoring message is sent, the
+    backend steps with the torque of the previous cycle's answer, then the emulator waits for this one,
+    so that the step and the client's computation overlap (two processes on two CPUs). The torque of an
+    answer is then applied one step later, which is the one-cycle actuation delay: the backend must not
+    add its own (a SimArm with delay_cycles=0). Against a backend that delays by one cycle in the plain
+    order, the motion is the same.
     """
 
     def __init__(self, backend: ArmBackend, client_address: tuple[str, int], *, version: str = "2.7",
@@ -233,7 +240,8 @@ class FriEmulator:
                  answer_timeout_s: float = 0.05, commanding_wait_answers: int = 3,
                  position_control: JointImpedance = JointImpedance(), torque_mode_impedance: JointImpedance = PURE_TORQUE,
                  bind_address: tuple[str, int] = ("127.0.0.1", 0), robot_epoch_unix_s: float | None = None,
-                 seed: int = 0, record_limit: int = 100_000, answer_spin_fraction: float = 0.5) -> None:
+                 seed: int = 0, record_limit: int = 100_000, answer_spin_fraction: float = 0.5,
+                 step_while_waiting: bool = False) -> None:
         if not (isinstance(send_period_ms, int) and send_period_ms >= 1):
             raise ValueError(f"send_period_ms must be a positive integer, got {send_period_ms!r}")
         steps = send_period_ms * 1e-3 / backend.dt_s
@@ -247,6 +255,8 @@ class FriEmulator:
             raise ValueError(f"answer_timeout_s must be a finite number >= 0, got {answer_timeout_s!r}")
         if not (isinstance(answer_spin_fraction, (int, float)) and 0.0 <= answer_spin_fraction <= 1.0):
             raise ValueError(f"answer_spin_fraction must be in [0, 1], got {answer_spin_fraction!r}")
+        if step_while_waiting and (timing != "lockstep" or round(steps) != 1):
+            raise ValueError("step_while_waiting needs lock-step timing and one backend step per send period")
         if not (isinstance(commanding_wait_answers, int) and commanding_wait_answers >= 1):
             raise ValueError(f"commanding_wait_answers must be a positive integer, got {commanding_wait_answers!r}")
         if not isinstance(quality, QualityThresholds):
@@ -266,6 +276,7 @@ class FriEmulator:
         self._period_ns = send_period_ms * 1_000_000
         self.receive_multiplier = receive_multiplier
         self.timing = timing
+        self.step_while_waiting = bool(step_while_waiting)
         self._thresholds = quality
         self._faults = faults
         self._answer_timeout_ns = int(answer_timeout_s * 1e9)
@@ -316,6 +327,8 @@ class FriEmulator:
         self._delay_line: deque = deque()          # (cycle it takes effect, joint position, joint torque)
         self._held_datagram: bytes | None = None
         snapshot = backend.arm_snapshot()
+        self._measured = snapshot           # what the last monitoring message reported (the answer's basis)
+        self._stepped_ahead = False         # step_while_waiting: the backend stepped past _measured this cycle
         self._q_target = np.array(snapshot.q, dtype=np.float64)     # the interpolator / hold position
         self._torque_in_force = np.zeros(NUMBER_OF_JOINTS)
         self._next_send_ns: int | None = None
@@ -437,7 +450,7 @@ class FriEmulator:
         self._command_mode = ClientCommandMode.NO_COMMAND_MODE
         self._overlay_type = OverlayType.NO_OVERLAY
         self._control_mode = ControlMode.POSITION_CONTROLMODE
-        self._q_target = np.array(self._backend.arm_snapshot().q, dtype=np.float64)
+        self._q_target = np.array(self._arm_now().q, dtype=np.float64)
         self._torque_in_force = np.zeros(NUMBER_OF_JOINTS)
         self._delay_line.clear()
         ready = self._quality >= ConnectionQuality.GOOD
@@ -479,6 +492,10 @@ class FriEmulator:
         """Take the client's answers (lock-step: wait for it; real-time: until the next send time),
         update quality and state, apply the command, step the backend."""
         if self.timing == "lockstep":
+            if self.step_while_waiting:
+                with self._lock:
+                    self._backend.step()            # the previous answer's torque (see the class docstring)
+                    self._stepped_ahead = True
             self._collect_lockstep()
         else:
             self._collect_realtime()
@@ -519,7 +536,7 @@ class FriEmulator:
             self.counters.send_errors += 1
 
     def _build_monitoring(self, counter: int) -> bytes:
-        snapshot = self._backend.arm_snapshot()
+        snapshot = self._measured = self._backend.arm_snapshot()     # _arm_now() while stepped ahead
         message = self._monitoring
         message.Clear()
         header = message.header
@@ -711,14 +728,22 @@ class FriEmulator:
         healthy = self._safety_state == SafetyState.NORMAL_OPERATION and self._drive_states[0] == DriveState.ACTIVE
         active = healthy and self._state == SessionState.COMMANDING_ACTIVE
         for _ in range(self._steps_per_cycle):
-            snapshot = backend.arm_snapshot()
+            snapshot = self._arm_now()
             error = self._q_target - snapshot.q
             if active and self._command_mode == ClientCommandMode.TORQUE:
                 tau = self._torque_in_force + self._torque_k * error - self._torque_d * snapshot.dq
             else:
                 tau = self._position_k * error - self._position_d * snapshot.dq
             backend.command_torque(tau)
-            backend.step()
+            if self._stepped_ahead:
+                self._stepped_ahead = False
+            else:
+                backend.step()
+
+    def _arm_now(self):
+        """The arm as this cycle's answer sees it: the backend's snapshot, or once step_while_waiting has
+        stepped the backend ahead, the snapshot the monitoring message reported."""
+        return self._measured if self._stepped_ahead else self._backend.arm_snapshot()
 
     # ------------------------------------------------------------------ thread mode and life cycle
     def start(self) -> None:

@@ -10,6 +10,12 @@ the machine's speed; the loop waits for a silent robot (`robot_timeout_s=None`).
 
 Everything that touches the cell (the emulators' steps, the devices' B-mode and depth frames, the
 tool change) runs in the thread that drives the runner.
+
+A command over the wire acts one cycle after the message it answers. `build_wire_session` builds the cell
+without an actuation delay of its own and lets the emulator provide that cycle: it steps the cell with
+the previous answer's torque while the loop computes this one (FriEmulator `step_while_waiting`), so the
+physics and the control run at once on two CPUs, and the motion is that of the in-process cell with its
+one-cycle delay. A cell that delays actuation itself keeps the plain order (send, answer, step).
 """
 from __future__ import annotations
 
@@ -42,7 +48,8 @@ class SimWireRobot:
 
     def connect(self, client_address: tuple[str, int]) -> None:
         self.fri = FriEmulator(self.cell, client_address, version=self.fri_version, timing="lockstep",
-                               answer_timeout_s=ANSWER_TIMEOUT_S, robot_epoch_unix_s=0.0)   # robot clock = cell clock
+                               answer_timeout_s=ANSWER_TIMEOUT_S, robot_epoch_unix_s=0.0,   # robot clock = cell clock
+                               step_while_waiting=self.cell.config.delay_cycles == 0)       # see the module docstring
 
     def step(self) -> None:
         """One robot cycle: an F/T record, the monitoring message, the client's answer, one physics step."""
@@ -123,5 +130,6 @@ def build_wire_session(phantom="C", seed: int = 0, random_phantom_pose: bool = T
                        busy_poll: bool = False) -> WireSession:
     """The cell (phantom at a seeded random pose) with the real-time process on the wire, commanding.
     busy_poll: the real-time process spins on its FRI socket (see `WireSession`)."""
-    return WireSession(build_sim_cell(phantom, seed, random_phantom_pose), limits, fri_version, busy_poll)
+    return WireSession(build_sim_cell(phantom, seed, random_phantom_pose, delay_cycles=0), limits, fri_version,
+                       busy_poll)
 

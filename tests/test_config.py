@@ -1,3 +1,5 @@
+import os
+
 import pytest
 
 from rus_service.config import Config, ConfigError, config_from_dict, load_config
@@ -73,7 +75,7 @@ def test_the_robot_pcs_real_time_process_comes_from_the_config():
         rt_config_from(config_from_dict({"ft": {"kind": "serial"}}))
 
 
-@pytest.mark.parametrize("argv", [["demo", "--out", "unused", "--rt-busy-poll"],
+@pytest.mark.parametrize("argv", [["demo", "--out", "unused", "--transport", "inprocess", "--rt-busy-poll"],
                                   ["daemon", "--sim", "--transport", "inprocess", "--rt-busy-poll"],
                                   ["daemon", "--config", "robot-pc.toml", "--rt-busy-poll"]])
 def test_busy_polling_outside_a_wire_simulation_is_refused_before_anything_starts(argv, tmp_path, monkeypatch, capsys):
@@ -84,3 +86,20 @@ def test_busy_polling_outside_a_wire_simulation_is_refused_before_anything_start
     assert main(argv) == 2
     assert "--rt-busy-poll" in capsys.readouterr().err
     assert [p.name for p in tmp_path.iterdir()] == ["robot-pc.toml"]
+
+
+@pytest.mark.parametrize("argv, cpus, expected", [
+    (["demo", "--out", "d"], 2, ("wire", True)),                        # the main job: over the wire, spinning
+    (["demo", "--out", "d"], 1, ("wire", False)),                       # one CPU: the loop must sleep
+    (["demo", "--out", "d", "--no-rt-busy-poll"], 2, ("wire", False)),
+    (["demo", "--out", "d", "--transport", "inprocess"], 2, ("inprocess", False))])
+def test_the_demo_runs_over_the_wire_and_spins_where_the_loop_can_have_a_cpu(argv, cpus, expected, monkeypatch):
+    import rus_service.demo
+    from rus_service.cli import main
+
+    ran = []
+    monkeypatch.setattr(rus_service.demo, "run_demo",
+                        lambda out, seed, transport, rt_busy_poll: ran.append((transport, rt_busy_poll)) or 0)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cpus)))
+    assert main(argv) == 0
+    assert ran == [expected]

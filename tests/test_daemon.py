@@ -4,8 +4,9 @@ the MCAP recorder, the report; and its RPC handlers under malformed input.
 On the default transport, the wire, the daemon's sessions go through the real-time process with the real
 FRI client and Net F/T driver against the cell's emulators: here a sweep is paused, resumed and aborted that
 way, and a daemon is SIGKILLed mid-session. The whole sessions with metrics run the control core in-process
-(`--transport inprocess`, the same core without the wire), which is about five times faster: a whole
-session over the wire takes ~18 minutes on the 2-core machine, so it is opt-in (RUS_SLOW_TESTS=1)."""
+(`--transport inprocess`, the same core without the wire), about 2.5 times faster: a whole session over the
+wire (the main job, `rus demo`) takes 7.5 minutes on the 2-core machine with its loop spinning on a CPU of
+its own, which the suite's second worker needs, so here it is opt-in (RUS_SLOW_TESTS=1)."""
 from __future__ import annotations
 
 import json
@@ -107,7 +108,7 @@ def test_whole_session_through_the_daemon(tmp_path):
     whole_session_with_metrics(tmp_path, "inprocess")
 
 
-@pytest.mark.skipif(not os.environ.get("RUS_SLOW_TESTS"), reason="a whole session over the wire takes ~18 min; "
+@pytest.mark.skipif(not os.environ.get("RUS_SLOW_TESTS"), reason="a whole session over the wire takes 8-15 min; "
                                                                  "RUS_SLOW_TESTS=1 runs it")
 @pytest.mark.timeout(2400)
 def test_whole_session_through_the_daemon_and_the_wire(tmp_path):

@@ -50,6 +50,8 @@ def _move_and_hold(runner) -> list:
 
 def test_the_wire_changes_nothing_and_keeps_one_clock(wire):
     runner, cell = wire.runner, wire.cell
+    # the emulator steps the cell while the loop computes; the cell delays nothing itself (module docstring)
+    assert wire.robot.fri.step_while_waiting and cell.arm.delay_cycles == 0
     snapshots = []
     runner.recorders.append(lambda snap, out: snapshots.append((snap.t_s, cell.arm_snapshot().t_s,
                                                                 runner.state.cycle)))
@@ -102,6 +104,7 @@ def test_busy_polling_on_the_robot_sides_only_cpu_is_refused_before_anything_sta
 
 def test_contact_tool_change_trip_and_reset_over_the_wire(wire_above_phantom):
     wire = wire_above_phantom
+    assert not wire.robot.fri.step_while_waiting         # a cell with its own actuation delay: the plain order
     runner, cell = wire.runner, wire.cell
     runner.bias_ft()
     T = runner.observation().T_base_tool
