@@ -108,7 +108,7 @@ def test_whole_session_through_the_daemon(tmp_path):
     whole_session_with_metrics(tmp_path, "inprocess")
 
 
-@pytest.mark.skipif(not os.environ.get("RUS_SLOW_TESTS"), reason="a whole session over the wire takes 8-15 min; "
+@pytest.mark.skipif(not os.environ.get("RUS_SLOW_TESTS"), reason="a whole session over the wire takes ~9 min; "
                                                                  "RUS_SLOW_TESTS=1 runs it")
 @pytest.mark.timeout(2400)
 def test_whole_session_through_the_daemon_and_the_wire(tmp_path):
