@@ -496,6 +496,9 @@ class RTState:
 _STATE_OFFSETS = STATE_LAYOUT.offsets()     # field name -> index of its first value in the record
 _STATE_COUNTERS = ("applied_target_seq", "applied_gains_seq", "applied_reset_seq", "applied_estop_seq",
                    "applied_bias_ft_seq", "applied_tool_seq", "reset_refused", "commands_refused")   # integer counts
+_STATE_ARRAYS = tuple((name, slice(_STATE_OFFSETS[name], _STATE_OFFSETS[name] + int(np.prod(shape))), shape)
+                      for name, shape in STATE_LAYOUT.fields
+                      if name in ("q", "tau_measured_nm", "T_base_tool", "v_base_tool", "wrench_tool", "tau_nm"))
 
 
 class RTControlHandle:
@@ -607,10 +610,8 @@ class RTControlHandle:
             cycle=int(v[o["cycle"]]), t_s=v[o["t_s"]], t0_robot_s=v[o["t0_robot_s"]],
             session_state=SessionState(int(v[o["session_state"]])),
             fri_quality=ConnectionQuality(int(v[o["fri_quality"]])), commanding=bool(v[o["commanding"]]),
-            q=record[o["q"]:o["q"] + 7], tau_measured_nm=record[o["tau_measured_nm"]:o["tau_measured_nm"] + 7],
-            tool=TOOLS[int(v[o["tool_code"]])], T_base_tool=record[o["T_base_tool"]:o["T_base_tool"] + 16].reshape(4, 4),
-            v_base_tool=record[o["v_base_tool"]:o["v_base_tool"] + 6],
-            wrench_tool=record[o["wrench_tool"]:o["wrench_tool"] + 6], tau_nm=record[o["tau_nm"]:o["tau_nm"] + 7],
+            tool=TOOLS[int(v[o["tool_code"]])],
+            **{name: record[part].reshape(shape) for name, part, shape in _STATE_ARRAYS},
             trip=TRIP_REASON_CODES[code] if code >= 0 and v[o["tripped"]] else None,
             trip_t_s=v[o["trip_t_s"]], max_force_since_trip_n=v[o["max_force_since_trip_n"]],
             **{name: int(v[o[name]]) for name in _STATE_COUNTERS},

@@ -260,7 +260,7 @@ def detect_bone_surface(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACING
     img = _image(image)
     su, sv = _spacing(pixel_spacing_m)
     r0, r1 = _rows(depth_band_m, img.shape[0], sv)
-    smooth = _smoothed(img, smoothing_m, su, sv, smoothed)
+    smooth = _smoothed(img, smoothing_m, su, sv, smoothed, (0, img.shape[0]))
     smooth = ndimage.uniform_filter1d(smooth, size=max(int(round(0.5e-3 / su)), 1), axis=1)
     band = smooth[r0:r1]
     peak_rows = r0 + np.argmax(band, axis=0)
@@ -304,14 +304,15 @@ def _tissue_level(smooth: np.ndarray, top_row: int, bottom_rows: np.ndarray, min
     return float(np.median(values))
 
 
-def _smoothed(img: np.ndarray, smoothing_m: float, su: float, sv: float,
-              smoothed: np.ndarray | None) -> np.ndarray:
-    """The whole image Gaussian-smoothed by smoothing_m (m), or `smoothed` if the caller has it."""
+def _smoothed(img: np.ndarray, smoothing_m: float, su: float, sv: float, smoothed: np.ndarray | None,
+              rows: tuple[int, int]) -> np.ndarray:
+    """Rows rows[0]:rows[1] of the image Gaussian-smoothed by smoothing_m (m): of `smoothed` (the whole
+    image smoothed so) if the caller has it, else computed on that crop (see _gaussian)."""
     if smoothed is None:
-        return _gaussian(img, smoothing_m, su, sv)
+        return _gaussian(img, smoothing_m, su, sv, rows)
     if smoothed.shape != img.shape:
         raise ValueError(f"smoothed: must have the image's shape {img.shape}")
-    return smoothed
+    return smoothed[rows[0]:rows[1]]
 
 
 def bone_surface_points_from_frame(image: np.ndarray, T_base_probe: np.ndarray,
@@ -353,11 +354,7 @@ def detect_shadow_columns(image: np.ndarray, pixel_spacing_m=DEFAULT_PIXEL_SPACI
     if smoothing_m < 0:
         raise ValueError("smoothing_m: must be >= 0")
     r0, r1 = _rows(depth_band_m, img.shape[0], sv)
-    if smoothed is None:
-        smooth = _gaussian(img, smoothing_m, su, sv, (r0, r1))
-    else:
-        smooth = _smoothed(img, smoothing_m, su, sv, smoothed)[r0:r1]
-    level = np.median(smooth, axis=0)
+    level = np.median(_smoothed(img, smoothing_m, su, sv, smoothed, (r0, r1)), axis=0)
     return level <= max_ratio * np.percentile(level, 90)
 
 
