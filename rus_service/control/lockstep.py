@@ -24,6 +24,7 @@ class LockstepRunner(PrimitiveRunner):
         self._ft_t_s = 0.0
         self.last: CycleOutput | None = None
         self.last_compute_s = 0.0  # wall time of the last control cycle's computation, s
+        self.last_compute_cpu_s = 0.0  # its CPU time on this thread, s (preemption not counted)
         self.recorders: list = []
 
     @property
@@ -39,8 +40,9 @@ class LockstepRunner(PrimitiveRunner):
             self._ft_t_s = snap.t_s
         self.core.set_target(T_base_tool_d, snap.t_s)
         self.core.heartbeat(snap.t_s)
-        start_ns = time.perf_counter_ns()
+        start_ns, start_cpu_ns = time.perf_counter_ns(), time.thread_time_ns()
         out = self.core.cycle(CycleInput(snap.t_s, snap.q, ft.wrench, self._ft_t_s, ft_saturated=ft.saturated))
+        self.last_compute_cpu_s = (time.thread_time_ns() - start_cpu_ns) * 1e-9
         self.last_compute_s = (time.perf_counter_ns() - start_ns) * 1e-9
         self.cell.command_torque(out.tau_nm)
         self.cell.step()

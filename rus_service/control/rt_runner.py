@@ -238,6 +238,11 @@ class RTRunner(PrimitiveRunner):
         """Wall time of the real-time process's last control computation, s (its state record)."""
         return self.state.compute_us * 1e-6
 
+    @property
+    def last_compute_cpu_s(self) -> None:
+        """Not measured: the real-time process reports wall time only."""
+        return None
+
     def q(self) -> np.ndarray:
         return self.state.q.copy()
 

@@ -6,7 +6,8 @@ A runner has `core` (the control core, or a view of one in another process: `sup
 (one control cycle towards a target pose, base frame, m; returns a `CycleOutput`), `t_s` (robot time,
 s), `recorders` (callables `record(snapshot, out)` run after every cycle; `snapshot` has `t_s`, `q`
 (rad) and `tau_measured` (Nm)), `last_compute_s` (wall time of the last cycle's control computation, s),
-`bias_ft(duration_s)`, `q()` and `tool_changed(tool)`.
+`last_compute_cpu_s` (the same computation's CPU time on its thread, s, which other processes' load does
+not inflate; None where it is not measured), `bias_ft(duration_s)`, `q()` and `tool_changed(tool)`.
 Implementations: `rus_service.control.lockstep.LockstepRunner` (the control core in-process, one cycle
 per physics step of a simulated cell) and `rus_service.control.rt_runner.RTRunner` (the real-time
 control process over shared memory: the real robot, or the cell behind the wire-level emulators).

@@ -14,7 +14,9 @@ threads, child processes, the shared-memory segments it maps, glibc's heap (in u
 mapped blocks: `heap_sample`); and the control timing of the session:
 the control computation per cycle (`runner.last_compute_s`: the control core in-process, the real-time
 process's own figure over the wire) as p50/p99/max in microseconds, and late cycles (computation longer
-than the 1 ms cycle). The timing histogram is allocated once, before the first sample of memory.
+than the 1 ms cycle). In-process also `compute_cpu_*`: the same computation's CPU time on its thread
+(`runner.last_compute_cpu_s`), which does not count the time the thread waited for a core or for the GIL,
+so that it tells whether the computation itself grew from one session to the next on a loaded machine. The timing histogram is allocated once, before the first sample of memory.
 
 Each session's row is also printed to stderr as one JSON line as soon as it ends.
 
@@ -64,44 +66,49 @@ class CycleTimes:
         if t_s > self.max_s:
             self.max_s = t_s
 
-    def summary(self) -> dict:
+    def percentiles(self, name: str) -> dict:
+        """`{name}_p50_us`, `{name}_p99_us` and `{name}_max_us` (None with no cycle)."""
         n = int(self.counts.sum())
         if n == 0:
-            return {
-                "cycles": 0,
-                "compute_p50_us": None,
-                "compute_p99_us": None,
-                "compute_max_us": None,
-                "late_cycles": 0,
-            }
+            return {f"{name}_p50_us": None, f"{name}_p99_us": None, f"{name}_max_us": None}
         cum = np.cumsum(self.counts)
 
         def quantile_us(q: float) -> float:
             return float((np.searchsorted(cum, q * n) + 1) * HIST_BIN_S * 1e6)  # upper edge of the bin
 
         return {
-            "cycles": n,
-            "compute_p50_us": quantile_us(0.5),
-            "compute_p99_us": quantile_us(0.99),
-            "compute_max_us": round(self.max_s * 1e6, 1),
-            "late_cycles": int(self.late),
+            f"{name}_p50_us": quantile_us(0.5),
+            f"{name}_p99_us": quantile_us(0.99),
+            f"{name}_max_us": round(self.max_s * 1e6, 1),
         }
+
+    def summary(self) -> dict:
+        """The wall-time figures: cycles, `compute_*_us` and late cycles."""
+        return {"cycles": int(self.counts.sum()), **self.percentiles("compute"), "late_cycles": int(self.late)}
 
 
 class _TimedFactory:
-    """The simulator's session factory, each session's runner measured by `times` (a runner recorder)."""
+    """The simulator's session factory, each session's runner measured by a runner recorder: wall time into
+    `times`, CPU time (where the runner measures it: in-process) into `cpu_times`."""
 
-    def __init__(self, inner, times: CycleTimes):
+    def __init__(self, inner, times: CycleTimes, cpu_times: CycleTimes):
         self._inner = inner
         self._times = times
+        self._cpu_times = cpu_times
 
     def __getattr__(self, name):
         return getattr(self._inner, name)
 
     def open(self, seed, random_pose, put_state):
         rig = self._inner.open(seed, random_pose, put_state)
-        runner, times = rig.runner, self._times
-        runner.recorders.append(lambda snap, out: times.add(runner.last_compute_s))
+        runner, times, cpu_times = rig.runner, self._times, self._cpu_times
+
+        def record(snap, out) -> None:
+            times.add(runner.last_compute_s)
+            if (cpu_s := runner.last_compute_cpu_s) is not None:
+                cpu_times.add(cpu_s)
+
+        runner.recorders.append(record)
         return rig
 
 
@@ -270,11 +277,14 @@ def _summary(rows: list[dict]) -> dict:
                 "fds_2_last": [a["fds"], b["fds"]],
                 "os_threads_2_last": [a["os_threads"], b["os_threads"]],
                 "shm_segments_2_last": [a["shm_segments"], b["shm_segments"]],
-                "compute_p99_ratio_last_to_2": (
-                    round(b["compute_p99_us"] / a["compute_p99_us"], 3)
-                    if a["compute_p99_us"] and b["compute_p99_us"]
-                    else None
-                ),
+                **{
+                    f"{name}_p99_ratio_last_to_2": (
+                        round(b[f"{name}_p99_us"] / a[f"{name}_p99_us"], 3)
+                        if a[f"{name}_p99_us"] and b[f"{name}_p99_us"]
+                        else None
+                    )
+                    for name in ("compute", "compute_cpu")
+                },
             }
         )
     return out
@@ -317,9 +327,9 @@ def run_soak(
         # (PAUSED) and stayed so for an operator's resume that an unattended soak never sends
         auth=replace(cfg.auth, lease_timeout_s=SOAK_LEASE_TIMEOUT_S),
     )
-    times = CycleTimes()
+    times, cpu_times = CycleTimes(), CycleTimes()
     out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="rus-soak-"))
-    daemon = Daemon(cfg, out, _TimedFactory(SimSessionFactory(cfg), times), insecure=True)  # loopback only
+    daemon = Daemon(cfg, out, _TimedFactory(SimSessionFactory(cfg), times, cpu_times), insecure=True)  # loopback
     daemon.start_recorder()
     server = threading.Thread(target=daemon.serve_forever, name="soak-daemon", daemon=True)
     server.start()
@@ -332,10 +342,12 @@ def run_soak(
         descriptors = open_descriptors()
         for i in range(sessions):
             times.reset()
+            cpu_times.reset()
             row = _run_one(client, i + 1, seed + i * seed_step, lines, robot_times)
             if daemon.worker is not None:  # the session's end: its worker has released what it freed
                 daemon.worker.join(timeout=120.0)
             row.update(times.summary())
+            row.update(cpu_times.percentiles("compute_cpu"))
             row.update(settled_sample())
             row.update(descriptors_changed(descriptors, descriptors := open_descriptors()))
             rows.append(row)

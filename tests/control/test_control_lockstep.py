@@ -72,6 +72,18 @@ def test_the_run_loop_checks_before_every_cycle_and_after_the_outcome_and_hooks_
     assert runner.t_s - t0 == pytest.approx(0.1, abs=2e-3)
 
 
+def test_each_cycle_reports_its_computation_in_wall_and_thread_cpu_time():
+    """last_compute_s and last_compute_cpu_s: both positive and well under the 1 ms cycle for a free-space
+    cycle (the CPU time is what the soak compares across sessions on a loaded machine)."""
+    _, _, runner, T_start = make_rig(0.045, -0.05, 0.03)
+    cpu_s = []
+    for _ in range(50):
+        runner.cycle(T_start)
+        cpu_s.append(runner.last_compute_cpu_s)
+        assert runner.last_compute_s > 0.0
+    assert all(c >= 0.0 for c in cpu_s) and float(np.median(cpu_s)) > 0.0 and float(np.median(cpu_s)) < 1e-3
+
+
 def test_free_space_line_tracking_error_under_1_mm():
     cell, core, runner, T_start = make_rig(0.045, -0.05, 0.03)
     runner.hold(0.2)

@@ -163,6 +163,7 @@ def whole_session_with_metrics(tmp_path, transport: str) -> None:
     check_logs(out)
 
 
+@pytest.mark.long
 @pytest.mark.timeout(900)
 def test_whole_session_through_the_daemon(tmp_path):
     whole_session_with_metrics(tmp_path, "inprocess")
@@ -174,6 +175,7 @@ def test_whole_session_through_the_daemon_and_the_wire(tmp_path):
     whole_session_with_metrics(tmp_path, "wire")
 
 
+@pytest.mark.long
 @pytest.mark.timeout(900)
 def test_pause_resume_and_abort_in_a_sweep_through_the_wire(tmp_path):
     out, port, daemon = launch(tmp_path)
@@ -224,6 +226,7 @@ def test_pause_resume_and_abort_in_a_sweep_through_the_wire(tmp_path):
     assert "Traceback" not in (out.parent / f"daemon_{port}.log").read_text()
 
 
+@pytest.mark.long
 @pytest.mark.timeout(1200)
 def test_estop_while_the_probe_scans_faults_retracts_and_resets(tmp_path):
     out, port, daemon = launch(tmp_path, transport="inprocess")
@@ -232,7 +235,8 @@ def test_estop_while_the_probe_scans_faults_retracts_and_resets(tmp_path):
         # A session e-stopped while the probe scans: FAULT with the reason, the probe lifted off.
         wrenches = []
         client.subscribe("wrench", lambda msg: wrenches.append(msg["wrench_tool"][2]))
-        client.call("session.start", session_start_params("rgbd", seed=4, random_pose=True))
+        # Two lines (the soak's short session) reach the probe in a third of the default's time.
+        client.call("session.start", session_start_params("rgbd", seed=1, lines=2))
         client.start_heartbeat()  # the operator keeps the session's lease
         deadline = time.monotonic() + 600
         while client.call("status")["awaiting_tool"] != "probe":
@@ -259,6 +263,7 @@ def test_estop_while_the_probe_scans_faults_retracts_and_resets(tmp_path):
     check_logs(out)
 
 
+@pytest.mark.long
 @pytest.mark.timeout(600)
 def test_sigkill_mid_session_leaves_a_recoverable_log(tmp_path):
     out, port, daemon = launch(tmp_path)

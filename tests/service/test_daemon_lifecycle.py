@@ -146,6 +146,7 @@ def _mount_tmpfs(path: Path, size: str) -> bool:
     )
 
 
+@pytest.mark.long
 @pytest.mark.timeout(400)
 def test_a_full_disk_stops_the_recorder_pauses_the_session_and_the_recorder_comes_back(tmp_path):
     log = tmp_path / "out" / "log"

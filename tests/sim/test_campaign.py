@@ -212,6 +212,7 @@ def test_local_campaign_writes_records_and_summary(local_run, tmp_path):
     assert all((tmp_path / p).stat().st_size > 1000 for p in with_plots["plots"])
 
 
+@pytest.mark.long
 def test_ray_executor_gives_identical_per_trial_metrics(local_run, tmp_path):
     ray = pytest.importorskip("ray")
     spec, out, _ = local_run
