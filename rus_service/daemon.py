@@ -1028,7 +1028,8 @@ class Daemon:
         except Exception as exc:  # noqa: BLE001 - a session error must end in FAULT, not kill the daemon
             ended = self.sm.transitions > first_transition and not self.sm.running
             if not ended:  # still running, or it failed before it started (the last session's state)
-                self.sm.fault(f"internal error: {exc}")
+                # a SessionFault names its cause (a device the factory could not open); anything else is ours
+                self.sm.fault(str(exc) if isinstance(exc, SessionFault) else f"internal error: {exc}")
             self.event("error", "SESSION_ERROR", repr(exc))
             if self.outcomes.get(operation_id) is None:
                 self._keep_outcome(

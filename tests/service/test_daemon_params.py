@@ -69,6 +69,41 @@ def test_session_start_waits_for_the_previous_worker_or_refuses(daemon, monkeypa
     daemon.worker.join()
 
 
+def test_a_device_the_factory_cannot_open_faults_the_session_under_its_own_name(tmp_path, monkeypatch):
+    """A SessionFault from the factory's open (a frame grabber gone) is the session's fault reason and its
+    outcome's, not an 'internal error'. The robot PC's daemon with a template of its folder, past the robot
+    check."""
+    import json
+
+    from rus_service.session_types import SessionFault
+    from template_files import small_template_doc
+
+    def grabber_gone(seed, random_pose, put_state):
+        raise SessionFault("frame grabber /dev/video0: No such device")
+
+    (tmp_path / "templates").mkdir()
+    (tmp_path / "templates" / "small.json").write_text(json.dumps(small_template_doc()))
+    cfg = Config()
+    cfg = replace(
+        cfg,
+        bus=replace(cfg.bus, listen=(f"tcp/127.0.0.1:{free_port()}",)),
+        recording=replace(cfg.recording, enabled=False),
+        template=replace(cfg.template, dir=str(tmp_path / "templates"), default="small"),
+    )
+    d = Daemon(cfg, tmp_path, HardwareSessionFactory(cfg), insecure=True)
+    try:
+        monkeypatch.setattr(d.factory, "check_start", lambda corners_source: None)
+        monkeypatch.setattr(d.factory, "open", grabber_gone)
+        operation_id = d._session_start(CORNERS)["operation_id"]
+        d.worker.join(30.0)
+        assert d.sm.state.value == "FAULT"
+        assert d.sm.fault_reason == "frame grabber /dev/video0: No such device"
+        outcome = d.outcomes.get(operation_id)
+        assert outcome is not None and outcome.state == "FAULT" and "frame grabber /dev/video0" in outcome.reason
+    finally:
+        d.shutdown()
+
+
 def test_the_force_trip_and_the_config_limits_reach_the_session(tmp_path):
     """A simulated daemon (in-process cell): `contact_force_limit_n` set over params.set and `[control]`'s
     retract distance are the supervisor's in the session that starts next."""
