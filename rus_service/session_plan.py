@@ -3,8 +3,8 @@
 `tactile_motions`: from where the robot is, each mapped tactile line (LinearMove above its start,
 untwisted; approach; sweep; lift: control/tactile_sweep.py) and the sternum paths, which are known only
 after the rib sweeps and so are checked at PLAN_TACTILE as the template's orthogonal lines across the
-region (the paths run through the gaps between them), each from 17 mm above its start; then the lift
-for the tool change. `us_motions`: the tool change lift, the probe above the path's start (the turn of
+region (the paths run through the gaps between them), each from 17 mm above its start; it ends where the
+last sweep's lift ends, where the procedure's US stage begins. `us_motions`: the tool change lift, the probe above the path's start (the turn of
 the two equivalent ones the procedure picks), approach, the path at the US speed and, every
 `FAN_CHECK_SPACING_M` along it, every fan motion the fan policy may command: tilts both ways about the
 aperture axis up to `max_fan_tilt_rad` from every position of `fan_policy.fan_moves`, both looking back
@@ -99,8 +99,7 @@ def tactile_motions(model: RobotModel, lines, sternum_lines, n_out: np.ndarray, 
 
     items += [line_item(l, ABOVE_SURFACE_M, f"line {l.name}") for l in lines]
     items += [line_item(l, ABOVE_SURFACE_M + STERNUM_EXTRA_ABOVE_M, f"sternum path {l.name}") for l in sternum_lines]
-    items.append(lambda q: [_lift("tool change lift", _pose(model, q), TOOL_CHANGE_LIFT_M * n_out)])
-    return items
+    return items  # the tool change lift is the US stage's first motion: check_us checks it
 
 
 def _lift(name: str, T: np.ndarray, d: np.ndarray, tool: str = "indenter"):

@@ -116,7 +116,7 @@ def test_feasible_placements_pass_both_checks_with_their_margins(name, dx, dy, t
         assert r["min_joint_margin_deg"] >= 5.0 and r["max_joint_speed_fraction"] <= 0.5
         assert r["min_sigma_m"] >= 0.02 and r["min_clearance_mm"] >= 20.0
         assert r["poses"] > 100
-    assert result["tactile"]["motions"] == 8 * 4 + 3 * 4 + 1  # move, approach, sweep, lift; tool change lift
+    assert result["tactile"]["motions"] == 8 * 4 + 3 * 4  # move, approach, sweep, lift (the tool change: US's)
 
 
 @pytest.mark.parametrize("name, dx, dy, turn", INFEASIBLE[:1] + INFEASIBLE[2:])
@@ -371,7 +371,7 @@ def test_a_placement_only_another_elbow_clears_is_planned_with_that_posture():
     np.testing.assert_allclose(model.T_base_frame(report.q_posture), model.T_base_frame(Q_READY_RAD), atol=1e-3)
     assert np.max(np.abs(report.q_posture - Q_READY_RAD)) > math.radians(10.0)
     assert report.min_joint_margin_rad >= math.radians(5.0)
-    assert report.motions == 8 * 4 + 3 * 4 + 1 + 1  # every line, sternum path, the lift, and the elbow move
+    assert report.motions == 8 * 4 + 3 * 4 + 1  # every line and sternum path, and the elbow move
     d = report.as_dict()
     assert d["elbow_swivel_deg"] == report.elbow_swivel_deg and len(d["q_posture_deg"]) == 7
     assert d["default_posture_refused"].startswith("sternum path O")
