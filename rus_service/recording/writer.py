@@ -58,6 +58,7 @@ DEFAULT_CHUNK_SIZE = 1024 * 1024  # bytes of uncompressed records per chunk
 COMPRESSION = CompressionType.ZSTD
 _TRANSFORM_FIELD = re.compile(r"^T_([A-Za-z0-9]+)_([A-Za-z0-9_]+)$")
 _FRAME_SOURCES = ("tool_pose", "tactile_cloud", "template_registered")  # us_image: from its attachment
+TF_SOURCE_TOPICS = frozenset((*_FRAME_SOURCES, "us_image"))  # the bus topics whose samples also yield `/tf` messages
 _PATH_COLORS = {"path_planned": (0.2, 0.4, 1.0, 1.0), "path_mapped": (0.1, 0.8, 0.2, 1.0)}
 _PATH_THICKNESS_M = 0.002
 
@@ -348,8 +349,12 @@ def frame_transforms(message: dict, where: str, rename: dict[str, str] | None = 
     return transforms
 
 
-def raw_image(pixels: bytes, attachment: dict) -> dict:
-    """foxglove.RawImage (mono8, frame_id "us_image") from the us_image payload and its attachment."""
+def raw_image_json(pixels: bytes, attachment: dict) -> bytes:
+    """foxglove.RawImage (mono8, frame_id "us_image") from the us_image payload and its attachment, as JSON.
+
+    The bytes `_dumps` makes of the message with `data` (base64) last, written without JSON-escaping the
+    base64 text (its alphabet needs none): a frame is a few hundred kB of it, at the image rate.
+    """
     where = "us_image attachment"
     width, height = _field(attachment, "width", where), _field(attachment, "height", where)
     for name, value in (("width", width), ("height", height)):
@@ -357,15 +362,15 @@ def raw_image(pixels: bytes, attachment: dict) -> dict:
             raise ValueError(f"{where}: field {name!r} must be a positive integer, got {value!r}")
     if len(pixels) != width * height:
         raise ValueError(f"us_image payload: {len(pixels)} bytes, expected width*height = {width * height} (mono8)")
-    return {
+    header = {
         "timestamp": foxglove_time(_time_field(attachment, where)),
         "frame_id": US_IMAGE_FRAME,
         "width": width,
         "height": height,
         "encoding": "mono8",
         "step": width,
-        "data": base64.b64encode(pixels).decode("ascii"),
     }
+    return b"".join((_dumps(header)[:-1], b',"data":"', base64.b64encode(pixels), b'"}'))
 
 
 _FLOAT32 = 7  # foxglove.NumericType.FLOAT32
@@ -480,7 +485,7 @@ def mcap_messages(
         if attachment is None:
             raise ValueError("us_image: missing JSON attachment (width, height, t_s, ...)")
         meta = _json_object(attachment, "us_image attachment")
-        out = [(key, schema_name(topic), _dumps(raw_image(payload, meta)))]
+        out = [(key, schema_name(topic), raw_image_json(payload, meta))]
         return _stamp_ns(meta, "us_image attachment"), out + [
             (TF_TOPIC, "foxglove.FrameTransform", _dumps(tf))
             for tf in frame_transforms(meta, "us_image attachment", rename={"image": US_IMAGE_FRAME})
@@ -667,6 +672,7 @@ class SessionWriter:
 
 __all__ = [
     "FOXGLOVE_SCHEMAS",
+    "TF_SOURCE_TOPICS",
     "TF_TOPIC",
     "TOPIC_SCHEMAS",
     "US_IMAGE_FRAME",
@@ -684,7 +690,7 @@ __all__ = [
     "point_cloud",
     "pose_in_frame",
     "quaternion_from_rotation",
-    "raw_image",
+    "raw_image_json",
     "rus_schema",
     "transform_from_matrix",
 ]

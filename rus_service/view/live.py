@@ -8,7 +8,8 @@ never serves a WebSocket itself.
 What it serves:
 - every channel the MCAP recorder writes, with the same topics, schemas and messages
   (`recording.writer.channel_definitions` and `mcap_messages`: the live view and the log never differ);
-  message `log_time` = host wall-clock receive time, ns, as in the log;
+  message `log_time` = host wall-clock receive time, ns, as in the log; a sample is converted only when a
+  client is subscribed to a channel it becomes (the latched ones always, for the late joiner);
 - the latched state (scan state, tactile cloud, registered template, planned and mapped paths): a client
   that subscribes gets the last message at once (re-logged on the channel, so a client already
   subscribed to it sees that message a second time: the SDK has no per-client send);
@@ -43,7 +44,14 @@ import zenoh
 from rus_service import bus, bus_keys
 from rus_service.auth import ClientCredential, role_at_least
 from rus_service.bus import BusConfig
-from rus_service.recording.writer import bus_topic_of_key, channel_definitions, mcap_messages, schema_data
+from rus_service.recording.writer import (
+    TF_SOURCE_TOPICS,
+    TF_TOPIC,
+    bus_topic_of_key,
+    channel_definitions,
+    mcap_messages,
+    schema_data,
+)
 from rus_service.rpc import TUNABLE_PARAMS
 from rus_service.rpc_client import RpcClient, RpcError
 from rus_service.view import DEFAULT_HOST, DEFAULT_PORT, robot_frames
@@ -241,9 +249,15 @@ class LiveView:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         log_time_ns = time.time_ns()
         key = str(sample.key_expr)
-        attachment = sample.attachment
         try:
             topic = bus_topic_of_key(self.robot, key)
+        except ValueError as exc:
+            self._reject(key, f"skipping samples on {key}: {exc}")
+            return
+        if topic not in LATCHED_TOPICS and not self._has_sinks(topic, key):
+            return  # no client subscribed to what this sample becomes: not converted, not logged
+        attachment = sample.attachment
+        try:
             _, messages = mcap_messages(
                 topic, key, sample.payload.to_bytes(), None if attachment is None else attachment.to_bytes()
             )
@@ -262,17 +276,27 @@ class LiveView:
         if topic == "joints":
             self._log_link_frames(messages[0][2], log_time_ns, key)
 
+    def _has_sinks(self, topic: str, key: str) -> bool:
+        """Whether a client is subscribed to a channel a sample of `topic` on `key` becomes: its own, `/tf`
+        for the topics that carry transforms, the robot model's frames for joints."""
+        channels = self._channels
+        return (
+            channels[key].has_sinks()
+            or (topic in TF_SOURCE_TOPICS and channels[TF_TOPIC].has_sinks())
+            or (topic == "joints" and channels[robot_frames.ROBOT_TF_TOPIC].has_sinks())
+        )
+
     def _log_link_frames(self, data: bytes, log_time_ns: int, key: str) -> None:
         channel = self._channels[robot_frames.ROBOT_TF_TOPIC]
         if not channel.has_sinks():
             return
         joints = json.loads(data)
         try:
-            links = self._links.transforms(joints.get("q_rad"), float(joints["t_s"]))
+            links = self._links.message(joints.get("q_rad"), float(joints["t_s"]))
         except ValueError as exc:
             self._reject(key, f"no robot model frames from {key}: {exc}")
             return
-        channel.log(bus.encode_json(links), log_time=log_time_ns)
+        channel.log(links, log_time=log_time_ns)
         with self._lock:
             self.counts[robot_frames.ROBOT_TF_TOPIC] += 1
 
