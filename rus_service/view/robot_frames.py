@@ -98,8 +98,8 @@ class LinkFrames:
         self.joints = urdf_joints(urdf)
         self.root = self.joints[0]["parent"]
         self.nq = sum(j["type"] in MOVING_TYPES for j in self.joints)
-        # per transform: the JSON after its timestamp (a fixed joint's, and base -> robot/<root>'s, whole),
-        # or for a moving joint (frames up to the translation, origin translation, origin quaternion x y z w, axis)
+        # per transform, in message order: a fixed joint's JSON after its timestamp (base -> robot/<root> first,
+        # the identity), or a moving joint's (JSON up to its rotation, origin quaternion x y z w, unit axis)
         identity = _frames("base", FRAME_PREFIX + self.root) + _vector(0.0, 0.0, 0.0)
         self._parts: list = [identity + ',"rotation":' + _quaternion(0.0, 0.0, 0.0, 1.0) + "}"]
         for j in self.joints:
@@ -111,9 +111,10 @@ class LinkFrames:
                 self._parts.append(frames + _vector(*j["xyz"]) + ',"rotation":' + _quaternion(*q0) + "}")
 
     def message(self, q, t_s: float) -> bytes:
-        """The foxglove.FrameTransforms message (JSON) at joint values `q` and robot time `t_s` (s)."""
+        """The foxglove.FrameTransforms message (JSON bytes) at joint angles `q` (rad, a sequence of `nq`) and
+        robot time `t_s` (s); ValueError naming `q_rad` for angles that do not fit."""
         try:
-            q = [float(v) for v in q]
+            q = [] if isinstance(q, (str, bytes)) else [float(v) for v in q]
         except (TypeError, ValueError):
             q = []
         if len(q) != self.nq or not all(math.isfinite(v) for v in q):

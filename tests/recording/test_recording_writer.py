@@ -437,3 +437,14 @@ def test_an_existing_log_never_blocks_a_new_writer_and_is_never_overwritten(tmp_
     assert (tmp_path / "session_0001.mcap").read_bytes() == before
     assert (tmp_path / "session_0002.mcap").read_bytes() == b"a killed recorder's truncated file"
     assert log_info(tmp_path / "session_0003.mcap")["message_count"] == 1
+
+
+def test_the_raw_image_json_is_the_compact_json_of_its_message_with_the_pixels_last():
+    from rus_service.recording.writer import raw_image_json
+
+    pixels = bytes(range(256)) * 3  # every byte value, 16 x 48
+    data = raw_image_json(pixels, {"t_s": 2.5, "width": 16, "height": 48})
+    message = json.loads(data)
+    assert json.dumps(message, separators=(",", ":")).encode() == data
+    assert list(message)[-1] == "data" and base64.b64decode(message["data"]) == pixels
+    assert (message["timestamp"], message["step"]) == ({"sec": 2, "nsec": 500_000_000}, 16)

@@ -137,6 +137,22 @@ def test_subscribed_pose_wrench_and_image_decode_to_what_the_robot_sent(viewer, 
     assert {"tool", "us_image"} <= children
 
 
+def test_a_channel_no_client_subscribed_to_is_not_converted(viewer):
+    async def go():
+        client = await FoxgloveClient.connect(viewer.url)  # the earlier tests' clients have gone by now
+        before = dict(viewer.counts)
+        await client.subscribe([key("wrench")])
+        await client.wait_messages(key("wrench"), 3)
+        await client.close()
+        return before
+
+    before = run(go())
+    after = viewer.counts
+    assert after[key("wrench")] >= before.get(key("wrench"), 0) + 3
+    for topic in (key("joints"), key("control"), ROBOT_TF_TOPIC, key("tool_pose"), key("us_image")):
+        assert after[topic] == before.get(topic, 0), topic
+
+
 def _pose(transform: dict) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
