@@ -11,10 +11,20 @@ side), then runs one whole session (or `seconds` of it) and reports per channel:
   `stamp_ns` verbatim (the `rus.*` ones; the Foxglove-typed ones are converted and carry robot time only),
   and `bus_latency_ms` from the same stamp to the arrival at the Zenoh subscriber: what the bridge and the
   WebSocket add is the difference. The daemon stamps its 100 Hz state when its session thread queues it and
-  puts it in bursts (daemon.PUT_EVERY_CYCLES robot cycles), so both include that hold;
+  puts it in bursts (daemon.PUT_EVERY_CYCLES robot cycles), so both include that hold. The leg split:
+  `to_bridge_ms` from the stamp to the bridge's Zenoh callback (the message's `log_time`, wall clock, taken
+  to the monotonic clock by this process's offset between the two), `through_bridge_ms` from there to the
+  WebSocket client (conversion, the SDK, the socket and this client's own scheduling);
 - `log_messages`: what the recorder wrote on that channel between the first and the last message the client
   received (by log time, the wall-clock receive time both sides stamp), to compare with `ws_messages`;
-and the bridge's CPU use over the measurement (`bridge_cpu_pct_of_one_core`, from /proc utime + stime).
+and the bridge's CPU use over the measurement (`bridge_cpu_pct_of_one_core`, from /proc utime + stime, over
+wall time; `bridge_cpu_pct_per_robot_time`: the same CPU over the robot time the session ran, the load at
+the rates of a cell running in real time, as the simulator runs faster or slower than that);
+`robot_time_per_wall_s`: how fast the simulated session ran (robot seconds per wall second, `t_s` of the
+wrench stream over its arrival times); `bmode`: the B-mode frames on the bus by robot time (`t_s` of their attachments) and
+by wall time, over the whole span and over the imaging stretches (frames at most `IMAGING_GAP_S` of robot
+time apart: the procedure takes frames only while sweeping and tilting), the simulator's speed there, and
+`dropped_before_bus` (gaps in the frames' `seq`: captured frames the daemon's rate limit did not publish).
 """
 
 from __future__ import annotations
@@ -39,6 +49,30 @@ ROBOT = f"bench{os.getpid()}"
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 _ENDED = ("DONE", "FAULT", "IDLE")
 _START_TIMEOUT_S = 300.0  # building the simulated cell on a loaded 2-CPU host takes minutes
+IMAGING_GAP_S = 0.25  # robot s: consecutive B-mode frames closer than this belong to one imaging stretch
+_STAMP = b'"stamp_ns":'
+
+
+def _stamp_ns(data: bytes) -> int | None:
+    """A JSON message's top-level `stamp_ns` (the daemon puts it last), read without decoding the message:
+    this process measures on the same 2 cores as the bridge, so it decodes no more than it must."""
+    at = data.rfind(_STAMP)
+    if at < 0:
+        return None
+    digits = data[at + len(_STAMP) : at + len(_STAMP) + 24].split(b",", 1)[0].split(b"}", 1)[0]
+    return int(digits) if digits.isdigit() else None
+
+
+def _clock_offset_ns() -> int:
+    """Wall clock minus monotonic clock, ns (the tightest of a few reads)."""
+    best = None
+    for _ in range(5):
+        a = time.monotonic_ns()
+        wall = time.time_ns()
+        b = time.monotonic_ns()
+        if best is None or b - a < best[0]:
+            best = (b - a, wall - (a + b) // 2)
+    return best[1]
 
 
 def _cpu_s(pid: int) -> float:
@@ -48,14 +82,20 @@ def _cpu_s(pid: int) -> float:
 
 
 class _Source:
-    """Counts the robot's stream samples on the bus as they arrive (the publication side)."""
+    """Counts the robot's stream samples on the bus as they arrive (the publication side); keeps the B-mode
+    frames' (seq, robot t_s, arrival) and the robot time of the wrench stream."""
 
     def __init__(self, session, robot: str) -> None:
         self.counts: dict[str, int] = defaultdict(int)
         self.first: dict[str, int] = {}
         self.last: dict[str, int] = {}
         self.latency_ns: dict[str, list[int]] = defaultdict(list)
+        self.frames: list[tuple[int, float, int]] = []  # us_image: (seq, t_s robot s, arrival ns)
+        self.robot_first: tuple[float, int] | None = None  # wrench: (t_s robot s, arrival ns)
+        self.robot_last: tuple[float, int] | None = None
         self.measuring = False
+        self._image_key = bus_keys.topic_key(robot, "us_image")
+        self._wrench_key = bus_keys.topic_key(robot, "wrench")
         self._sub = session.declare_subscriber(bus_keys.all_streams(robot), self._on_sample)
 
     def _on_sample(self, sample) -> None:
@@ -65,13 +105,18 @@ class _Source:
         self.counts[key] += 1
         self.first.setdefault(key, now)
         self.last[key] = now
-        if sample.attachment is None:  # JSON streams: stamp_ns is the daemon's (us_image: its attachment)
-            try:
-                stamp = json.loads(sample.payload.to_bytes()).get("stamp_ns")
-            except ValueError:
-                return
-            if isinstance(stamp, int):
-                self.latency_ns[key].append(now - stamp)
+        if key == self._image_key:  # its attachment: seq, t_s, stamp_ns (the pixels are not looked at)
+            meta = json.loads(sample.attachment.to_bytes())
+            self.frames.append((int(meta["seq"]), float(meta["t_s"]), now))
+            self.latency_ns[key].append(now - int(meta["stamp_ns"]))
+            return
+        payload = sample.payload.to_bytes()
+        stamp = _stamp_ns(payload)
+        if stamp is not None:
+            self.latency_ns[key].append(now - stamp)
+        if key == self._wrench_key:
+            self.robot_last = (float(json.loads(payload)["t_s"]), now)
+            self.robot_first = self.robot_first or self.robot_last
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -115,9 +160,11 @@ async def _receive(ws, done: threading.Event, started: threading.Event, record: 
         entry["times"].append(now)
         entry["log_times"].append(log_time)
         if channel["schemaName"].startswith("rus."):
-            stamp = json.loads(frame[13:]).get("stamp_ns")
-            if isinstance(stamp, int):
+            stamp = _stamp_ns(frame[13:])
+            if stamp is not None:
                 entry["latency_ns"].append(now - stamp)
+                entry["stamps"].append(stamp)
+                entry["stamped_log_times"].append(log_time)
 
 
 def _rate(n: int, first_ns: int | None, last_ns: int | None) -> float | None:
@@ -133,6 +180,49 @@ def _percentiles(values_ms: np.ndarray) -> dict:
         "p99": float(np.percentile(values_ms, 99)),
         "max": float(values_ms.max()),
         "n": int(values_ms.size),
+    }
+
+
+def _legs(latency_ns: list, stamps: list, log_times: list, offset_ns: int) -> dict:
+    """The latency's two legs (ms) of messages with publication stamps `stamps` (monotonic ns), latencies
+    `latency_ns` and log times `log_times` (the bridge's Zenoh callback, wall clock ns): publication -> the
+    bridge (log time less the wall-minus-monotonic offset `offset_ns`) and the bridge -> the WebSocket client."""
+    published = np.asarray(stamps, dtype=np.int64)
+    at_bridge = np.asarray(log_times, dtype=np.int64) - offset_ns
+    arrived = published + np.asarray(latency_ns, dtype=np.int64)
+    return {
+        "to_bridge_ms": _percentiles((at_bridge - published) / 1e6),
+        "through_bridge_ms": _percentiles((arrived - at_bridge) / 1e6),
+    }
+
+
+def _bmode(frames: list[tuple[int, float, int]], record: dict) -> dict | None:
+    """The B-mode frames on the bus (source side: (seq, robot t_s, arrival monotonic ns)), see the module doc."""
+    if len(frames) < 2:
+        return None
+    seq = np.asarray([f[0] for f in frames])
+    robot = np.asarray([f[1] for f in frames])
+    wall = np.asarray([f[2] for f in frames], dtype=float) / 1e9
+    d_robot, d_wall = np.diff(robot), np.diff(wall)
+    imaging = (d_robot > 0) & (d_robot <= IMAGING_GAP_S)
+    n = int(imaging.sum())
+    robot_s, wall_s = float(d_robot[imaging].sum()), float(d_wall[imaging].sum())
+    ws = sum(len(e["times"]) for topic, e in record.items() if topic.endswith("/us/image"))
+    return {
+        "frames_on_bus": len(frames),
+        "frames_at_ws_client": ws,
+        "dropped_before_bus": int(np.clip(np.diff(seq) - 1, 0, None).sum()),
+        "span_robot_s": float(robot[-1] - robot[0]),
+        "span_wall_s": float(wall[-1] - wall[0]),
+        "rate_over_span_robot_hz": (len(frames) - 1) / float(robot[-1] - robot[0]),
+        "rate_over_span_wall_hz": (len(frames) - 1) / float(wall[-1] - wall[0]),
+        "imaging_intervals": n,
+        "imaging_robot_s": robot_s,
+        "imaging_wall_s": wall_s,
+        "rate_imaging_robot_hz": n / robot_s if robot_s > 0 else None,
+        "rate_imaging_wall_hz": n / wall_s if wall_s > 0 else None,
+        "robot_time_per_wall_s_imaging": robot_s / wall_s if wall_s > 0 else None,
+        "frame_interval_robot_s_p50": float(np.median(d_robot)),
     }
 
 
@@ -169,7 +259,9 @@ def run_view_bench(
     log = open(out / "daemon.log", "w")
     daemon = start_daemon(out, endpoint, ROBOT, transport, False, log)
     view = client = source = None
-    record: dict = defaultdict(lambda: {"times": [], "log_times": [], "latency_ns": []})
+    record: dict = defaultdict(
+        lambda: {"times": [], "log_times": [], "latency_ns": [], "stamps": [], "stamped_log_times": []}
+    )
     closes: list = []
     status_timeouts = 0
     try:
@@ -185,6 +277,7 @@ def run_view_bench(
             raise RuntimeError("the WebSocket client did not subscribe within 30 s")
         time.sleep(0.5)
         source.measuring = True
+        offset0_ns = _clock_offset_ns()
         cpu0, t0 = _cpu_s(view.pid), time.monotonic()
         client.call("session.start", session_start_params("rgbd", seed=seed, random_pose=True))
         client.start_heartbeat()  # the operator keeps the session's lease (a lapsed one retracts the session)
@@ -208,6 +301,7 @@ def run_view_bench(
                 raise RuntimeError(f"the session did not start within {_START_TIMEOUT_S} s (state {state})")
         elapsed = time.monotonic() - t0
         cpu = _cpu_s(view.pid) - cpu0
+        offset1_ns = _clock_offset_ns()
         source.measuring = False
         time.sleep(0.5)
         done.set()
@@ -225,6 +319,7 @@ def run_view_bench(
         log.close()
     all_log_times = [t for entry in record.values() for t in entry["log_times"]]
     logged = _log_counts(out / "log", min(all_log_times), max(all_log_times)) if all_log_times else {}
+    offset_ns = (offset0_ns + offset1_ns) // 2
     channels = {}
     for topic, entry in sorted(record.items()):
         lat = np.asarray(entry["latency_ns"], dtype=float) / 1e6
@@ -238,12 +333,16 @@ def run_view_bench(
         }
         if lat.size:
             row["latency_ms"] = _percentiles(lat)
+            row.update(_legs(entry["latency_ns"], entry["stamps"], entry["stamped_log_times"], offset_ns))
         if source.latency_ns.get(topic):
             row["bus_latency_ms"] = _percentiles(np.asarray(source.latency_ns[topic], dtype=float) / 1e6)
         channels[topic] = row
     latencies = (
         np.concatenate([np.asarray(e["latency_ns"], dtype=float) for e in record.values()] or [np.zeros(0)]) / 1e6
     )
+    merged = [[x for e in record.values() for x in e[k]] for k in ("latency_ns", "stamps", "stamped_log_times")]
+    first, last = source.robot_first, source.robot_last
+    robot_s = last[0] - first[0] if first is not None and last is not None and last[0] > first[0] else None
     return {
         "bench": "view",
         "transport": transport,
@@ -256,7 +355,13 @@ def run_view_bench(
         "measured_s": elapsed,
         "bridge_cpu_s": cpu,
         "bridge_cpu_pct_of_one_core": 100.0 * cpu / elapsed,
+        "robot_time_s": robot_s,
+        "robot_time_per_wall_s": robot_s / ((last[1] - first[1]) / 1e9) if robot_s else None,
+        "bridge_cpu_pct_per_robot_time": 100.0 * cpu / robot_s if robot_s else None,
         "latency_ms_all": _percentiles(latencies) if latencies.size else None,
+        "latency_legs_all": _legs(*merged, offset_ns) if latencies.size else None,
+        "clock_offset_drift_ms": (offset1_ns - offset0_ns) / 1e6,
+        "bmode": _bmode(source.frames, record),
         "ws_messages_total": sum(r["ws_messages"] for r in channels.values()),
         "log_messages_total": sum(r["log_messages"] for r in channels.values()),
         "channels": channels,
