@@ -32,7 +32,9 @@ _ENDPOINT = re.compile(r"^(tcp|tls|udp|quic|ws|unixsock-stream)/\S+$")
 _USER = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 # Default publication limits, Hz (topics absent here are not limited).
-DEFAULT_MAX_RATE_HZ: dict[str, float] = {"us_image": 10.0}
+# us_image: above the procedure's 10 Hz of robot time (config.PublishSection.image_rate_hz), which a cap at 10 Hz
+# would thin whenever the capture timing brings two frames closer than 100 ms of wall time
+DEFAULT_MAX_RATE_HZ: dict[str, float] = {"us_image": 20.0}
 
 # Topics whose messages must not be dropped under congestion (state changes, events).
 _RELIABLE_TOPICS = frozenset({"scan_state", "events", "audit"})

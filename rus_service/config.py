@@ -41,7 +41,9 @@ class ConfigError(ValueError):
 @dataclass(frozen=True)
 class PublishSection:
     state_rate_hz: float = 100.0  # joints, tool pose, wrench, safety
-    image_rate_hz: float = 10.0  # ultrasound frames on the bus (the recorder keeps what it gets)
+    # ultrasound frames on the bus, at most (the recorder keeps what it gets): the procedure takes its frames at
+    # 10 Hz of robot time, so the cap stands above that, or it would drop the frames its timing jitter brings closer
+    image_rate_hz: float = 20.0
 
 
 @dataclass(frozen=True)

@@ -142,7 +142,7 @@ def test_us_image_raw_pixels_with_json_attachment(net):
     T[:3, 3] = [0.5, 0.0, 0.2]
 
     def send():
-        clock.ns += 200_000_000  # 5 Hz, below the 10 Hz limit: never dropped
+        clock.ns += 200_000_000  # 5 Hz, below the 20 Hz limit: never dropped
         assert pub.publish(pixels, t_s=1.25, seq=7, pixel_spacing_m=(1e-4, 2e-4), T_base_image=T)
 
     assert send_until(send, lambda: bool(got))
@@ -178,15 +178,22 @@ def test_rate_limiter_keeps_average_rate_without_bursts():
         RateLimiter(0.0)
 
 
-def test_us_image_is_limited_to_10_hz_by_default(net):
+def test_us_image_is_limited_to_20_hz_by_default_and_a_jittered_10_hz_stream_passes_whole(net):
     robot, _ = net
     clock = FakeClock()
     pub = UsImagePublisher(robot, ROBOT, clock_ns=clock)
     frame = np.zeros((4, 4), np.uint8)
     sent = 0
-    for i in range(300):  # 30 Hz frames for 10 s
-        clock.ns = int(i * 1e9 / 30)
-        sent += pub.publish(frame, t_s=i / 30, seq=i, pixel_spacing_m=(1e-4, 1e-4), T_base_image=np.eye(4))
+    for i in range(300):  # 40 Hz frames for 7.5 s
+        clock.ns = int(i * 1e9 / 40)
+        sent += pub.publish(frame, t_s=i / 40, seq=i, pixel_spacing_m=(1e-4, 1e-4), T_base_image=np.eye(4))
+    assert sent == 150
+    jitter = np.random.default_rng(5).uniform(-0.02, 0.02, 100)  # the procedure's 10 Hz, +-20 ms of wall time
+    clock.ns += 10_000_000_000
+    start, sent = clock.ns, 0
+    for i in range(100):
+        clock.ns = start + int((i * 0.1 + jitter[i]) * 1e9)
+        sent += pub.publish(frame, t_s=i / 10, seq=i, pixel_spacing_m=(1e-4, 1e-4), T_base_image=np.eye(4))
     assert sent == 100
 
 
