@@ -53,13 +53,14 @@ IMAGING_GAP_S = 0.25  # robot s: consecutive B-mode frames closer than this belo
 _STAMP = b'"stamp_ns":'
 
 
-def _stamp_ns(data: bytes) -> int | None:
-    """A JSON message's top-level `stamp_ns` (the daemon puts it last), read without decoding the message:
-    this process measures on the same 2 cores as the bridge, so it decodes no more than it must."""
-    at = data.rfind(_STAMP)
+def _stamp_ns(data: bytes, start: int = 0) -> int | None:
+    """The top-level `stamp_ns` of the JSON message in data[start:] (the daemon puts it last), read without
+    decoding the message: this process measures on the same 2 cores as the bridge, so it decodes no more
+    than it must."""
+    at = data.rfind(_STAMP, start)
     if at < 0:
         return None
-    digits = data[at + len(_STAMP) : at + len(_STAMP) + 24].split(b",", 1)[0].split(b"}", 1)[0]
+    digits = data[at + len(_STAMP) : at + len(_STAMP) + 24].split(b",", 1)[0].split(b"}", 1)[0].strip()
     return int(digits) if digits.isdigit() else None
 
 
@@ -132,7 +133,8 @@ async def _client(url: str, done: threading.Event, started: threading.Event, rec
             async with websockets.connect(url, subprotocols=SUBPROTOCOLS, max_size=None) as ws:
                 await _receive(ws, done, started, record)
         except websockets.ConnectionClosed as exc:
-            closes.append({"t_monotonic_s": time.monotonic(), "code": exc.rcvd.code if exc.rcvd else None})
+            if not done.is_set():  # not the close of the end of the measurement
+                closes.append({"t_monotonic_s": time.monotonic(), "code": exc.rcvd.code if exc.rcvd else None})
 
 
 async def _receive(ws, done: threading.Event, started: threading.Event, record: dict) -> None:
@@ -146,25 +148,31 @@ async def _receive(ws, done: threading.Event, started: threading.Event, record: 
         json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": c["id"]} for i, c in subs.items()]})
     )
     started.set()
+    closer = asyncio.create_task(_close_when(done, ws))  # no timeout per frame: this process shares the cores
+    try:
+        async for frame in ws:
+            now = time.monotonic_ns()
+            if isinstance(frame, str) or frame[0] != 1:
+                continue
+            sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
+            channel = subs[sub_id]
+            entry = record[channel["topic"]]
+            entry["times"].append(now)
+            entry["log_times"].append(log_time)
+            if channel["schemaName"].startswith("rus."):
+                stamp = _stamp_ns(frame, 13)
+                if stamp is not None:
+                    entry["latency_ns"].append(now - stamp)
+                    entry["stamps"].append(stamp)
+                    entry["stamped_log_times"].append(log_time)
+    finally:
+        closer.cancel()
+
+
+async def _close_when(done: threading.Event, ws) -> None:
     while not done.is_set():
-        try:
-            frame = await asyncio.wait_for(ws.recv(), 0.2)
-        except TimeoutError:
-            continue
-        now = time.monotonic_ns()
-        if isinstance(frame, str) or frame[0] != 1:
-            continue
-        sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
-        channel = subs[sub_id]
-        entry = record[channel["topic"]]
-        entry["times"].append(now)
-        entry["log_times"].append(log_time)
-        if channel["schemaName"].startswith("rus."):
-            stamp = _stamp_ns(frame[13:])
-            if stamp is not None:
-                entry["latency_ns"].append(now - stamp)
-                entry["stamps"].append(stamp)
-                entry["stamped_log_times"].append(log_time)
+        await asyncio.sleep(0.2)
+    await ws.close()
 
 
 def _rate(n: int, first_ns: int | None, last_ns: int | None) -> float | None:
