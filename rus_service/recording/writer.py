@@ -262,6 +262,8 @@ def _field(message: dict, name: str, where: str) -> Any:
 
 def _time_field(message: dict, where: str) -> float:
     t_s = _field(message, "t_s", where)
+    if isinstance(t_s, _NumberText):
+        t_s = float(t_s)
     if isinstance(t_s, bool) or not isinstance(t_s, (int, float)) or not math.isfinite(t_s) or t_s < 0:
         raise ValueError(f"{where}: field 't_s' must be a finite time >= 0 s, got {reprlib.repr(t_s)}")
     return float(t_s)
@@ -451,9 +453,19 @@ def path_scene(message: dict, topic: str) -> dict:
     return {"deletions": [], "entities": [entity]}
 
 
-def _json_object(data: bytes, where: str) -> dict:
+class _NumberText(str):
+    """A JSON number with a fraction or an exponent, kept as its text: what a recorded-verbatim message is
+    decoded to, as its numbers are checked for being JSON, not used (a 1 kHz control batch holds thousands,
+    and turning them into floats was most of the check's time); `_time_field` reads `t_s` from it."""
+
+
+_CHECKING_DECODER = json.JSONDecoder(parse_float=_NumberText)
+
+
+def _json_object(data: bytes, where: str, numbers_as_text: bool = False) -> dict:
+    """The JSON object in `data`; numbers_as_text: its non-integer numbers as `_NumberText`."""
     try:
-        value = json.loads(data)
+        value = _CHECKING_DECODER.decode(data.decode()) if numbers_as_text else json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"{where}: not JSON ({error})") from None
     if not isinstance(value, dict):
@@ -490,7 +502,7 @@ def mcap_messages(
             (TF_TOPIC, "foxglove.FrameTransform", _dumps(tf))
             for tf in frame_transforms(meta, "us_image attachment", rename={"image": US_IMAGE_FRAME})
         ]
-    message = _json_object(payload, topic)
+    message = _json_object(payload, topic, numbers_as_text=topic not in TOPIC_SCHEMAS)  # verbatim: checked only
     if topic != "estop":
         _time_field(message, topic)
     transforms = frame_transforms(message, topic) if topic in _FRAME_SOURCES else []

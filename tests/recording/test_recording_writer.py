@@ -342,6 +342,10 @@ def _joints(**fields) -> bytes:
         (bus_keys.topic_key(ROBOT, "joints"), b"[1, 2]", None, "JSON must be an object"),
         (bus_keys.topic_key(ROBOT, "joints"), json.dumps({"q_rad": []}).encode(), None, "'t_s'"),
         (bus_keys.topic_key(ROBOT, "joints"), _joints(t_s=-1.0), None, "'t_s'"),
+        (bus_keys.topic_key(ROBOT, "joints"), _joints(t_s="1.5"), None, "'t_s'"),  # a string, not a number
+        (bus_keys.topic_key(ROBOT, "control"), b'{"t_s": 1e999, "q_rad": [[0.5]]}', None, "'t_s'"),  # inf
+        (bus_keys.topic_key(ROBOT, "control"), b'{"t_s": NaN}', None, "'t_s'"),
+        (bus_keys.topic_key(ROBOT, "control"), b'{"t_s": 1.5, "q_rad": [0.5,]}', None, "not JSON"),
         (bus_keys.topic_key(ROBOT, "joints"), _joints(stamp_ns="soon"), None, "'stamp_ns'"),
         (
             bus_keys.topic_key(ROBOT, "tool_pose"),
