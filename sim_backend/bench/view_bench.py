@@ -24,7 +24,10 @@ the rates of a cell running in real time, as the simulator runs faster or slower
 wrench stream over its arrival times); `bmode`: the B-mode frames on the bus by robot time (`t_s` of their attachments) and
 by wall time, over the whole span and over the imaging stretches (frames at most `IMAGING_GAP_S` of robot
 time apart: the procedure takes frames only while sweeping and tilting), the simulator's speed there, and
-`dropped_before_bus` (gaps in the frames' `seq`: captured frames the daemon's rate limit did not publish).
+`seq_gaps_at_source` (captured frames the bench's Zenoh subscriber did not get, by gaps in their `seq`:
+those the daemon's rate cap did not publish and those Zenoh dropped on the way to this subscriber, as
+us_image goes out with congestion control DROP; `frames_in_log` and `frames_at_ws_client` are what the
+recorder and the WebSocket client got of the same frames).
 """
 
 from __future__ import annotations
@@ -204,7 +207,7 @@ def _legs(latency_ns: list, stamps: list, log_times: list, offset_ns: int) -> di
     }
 
 
-def _bmode(frames: list[tuple[int, float, int]], record: dict) -> dict | None:
+def _bmode(frames: list[tuple[int, float, int]], record: dict, logged: dict[str, int]) -> dict | None:
     """The B-mode frames on the bus (source side: (seq, robot t_s, arrival monotonic ns)), see the module doc."""
     if len(frames) < 2:
         return None
@@ -216,10 +219,12 @@ def _bmode(frames: list[tuple[int, float, int]], record: dict) -> dict | None:
     n = int(imaging.sum())
     robot_s, wall_s = float(d_robot[imaging].sum()), float(d_wall[imaging].sum())
     ws = sum(len(e["times"]) for topic, e in record.items() if topic.endswith("/us/image"))
+    in_log = sum(n for topic, n in logged.items() if topic.endswith("/us/image"))
     return {
         "frames_on_bus": len(frames),
         "frames_at_ws_client": ws,
-        "dropped_before_bus": int(np.clip(np.diff(seq) - 1, 0, None).sum()),
+        "frames_in_log": in_log,
+        "seq_gaps_at_source": int(np.clip(np.diff(seq) - 1, 0, None).sum()),
         "span_robot_s": float(robot[-1] - robot[0]),
         "span_wall_s": float(wall[-1] - wall[0]),
         "rate_over_span_robot_hz": (len(frames) - 1) / float(robot[-1] - robot[0]),
@@ -369,7 +374,7 @@ def run_view_bench(
         "latency_ms_all": _percentiles(latencies) if latencies.size else None,
         "latency_legs_all": _legs(*merged, offset_ns) if latencies.size else None,
         "clock_offset_drift_ms": (offset1_ns - offset0_ns) / 1e6,
-        "bmode": _bmode(source.frames, record),
+        "bmode": _bmode(source.frames, record, logged),
         "ws_messages_total": sum(r["ws_messages"] for r in channels.values()),
         "log_messages_total": sum(r["log_messages"] for r in channels.values()),
         "channels": channels,
