@@ -58,6 +58,7 @@ DEFAULT_CHUNK_SIZE = 1024 * 1024  # bytes of uncompressed records per chunk
 COMPRESSION = CompressionType.ZSTD
 _TRANSFORM_FIELD = re.compile(r"^T_([A-Za-z0-9]+)_([A-Za-z0-9_]+)$")
 _FRAME_SOURCES = ("tool_pose", "tactile_cloud", "template_registered")  # us_image: from its attachment
+TF_SOURCE_TOPICS = frozenset((*_FRAME_SOURCES, "us_image"))  # the bus topics whose samples also yield `/tf` messages
 _PATH_COLORS = {"path_planned": (0.2, 0.4, 1.0, 1.0), "path_mapped": (0.1, 0.8, 0.2, 1.0)}
 _PATH_THICKNESS_M = 0.002
 
@@ -261,6 +262,8 @@ def _field(message: dict, name: str, where: str) -> Any:
 
 def _time_field(message: dict, where: str) -> float:
     t_s = _field(message, "t_s", where)
+    if isinstance(t_s, _NumberText):
+        t_s = float(t_s)
     if isinstance(t_s, bool) or not isinstance(t_s, (int, float)) or not math.isfinite(t_s) or t_s < 0:
         raise ValueError(f"{where}: field 't_s' must be a finite time >= 0 s, got {reprlib.repr(t_s)}")
     return float(t_s)
@@ -348,8 +351,12 @@ def frame_transforms(message: dict, where: str, rename: dict[str, str] | None = 
     return transforms
 
 
-def raw_image(pixels: bytes, attachment: dict) -> dict:
-    """foxglove.RawImage (mono8, frame_id "us_image") from the us_image payload and its attachment."""
+def raw_image_json(pixels: bytes, attachment: dict) -> bytes:
+    """foxglove.RawImage (mono8, frame_id "us_image") from the us_image payload and its attachment, as JSON.
+
+    The bytes `_dumps` makes of the message with `data` (base64) last, written without JSON-escaping the
+    base64 text (its alphabet needs none): a frame is a few hundred kB of it, at the image rate.
+    """
     where = "us_image attachment"
     width, height = _field(attachment, "width", where), _field(attachment, "height", where)
     for name, value in (("width", width), ("height", height)):
@@ -357,15 +364,15 @@ def raw_image(pixels: bytes, attachment: dict) -> dict:
             raise ValueError(f"{where}: field {name!r} must be a positive integer, got {value!r}")
     if len(pixels) != width * height:
         raise ValueError(f"us_image payload: {len(pixels)} bytes, expected width*height = {width * height} (mono8)")
-    return {
+    header = {
         "timestamp": foxglove_time(_time_field(attachment, where)),
         "frame_id": US_IMAGE_FRAME,
         "width": width,
         "height": height,
         "encoding": "mono8",
         "step": width,
-        "data": base64.b64encode(pixels).decode("ascii"),
     }
+    return b"".join((_dumps(header)[:-1], b',"data":"', base64.b64encode(pixels), b'"}'))
 
 
 _FLOAT32 = 7  # foxglove.NumericType.FLOAT32
@@ -446,9 +453,19 @@ def path_scene(message: dict, topic: str) -> dict:
     return {"deletions": [], "entities": [entity]}
 
 
-def _json_object(data: bytes, where: str) -> dict:
+class _NumberText(str):
+    """A JSON number with a fraction or an exponent, kept as its text: what a recorded-verbatim message is
+    decoded to, as its numbers are checked for being JSON, not used (a 1 kHz control batch holds thousands,
+    and turning them into floats was most of the check's time); `_time_field` reads `t_s` from it."""
+
+
+_CHECKING_DECODER = json.JSONDecoder(parse_float=_NumberText)
+
+
+def _json_object(data: bytes, where: str, numbers_as_text: bool = False) -> dict:
+    """The JSON object in `data`; numbers_as_text: its non-integer numbers as `_NumberText`."""
     try:
-        value = json.loads(data)
+        value = _CHECKING_DECODER.decode(data.decode()) if numbers_as_text else json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"{where}: not JSON ({error})") from None
     if not isinstance(value, dict):
@@ -480,12 +497,12 @@ def mcap_messages(
         if attachment is None:
             raise ValueError("us_image: missing JSON attachment (width, height, t_s, ...)")
         meta = _json_object(attachment, "us_image attachment")
-        out = [(key, schema_name(topic), _dumps(raw_image(payload, meta)))]
+        out = [(key, schema_name(topic), raw_image_json(payload, meta))]
         return _stamp_ns(meta, "us_image attachment"), out + [
             (TF_TOPIC, "foxglove.FrameTransform", _dumps(tf))
             for tf in frame_transforms(meta, "us_image attachment", rename={"image": US_IMAGE_FRAME})
         ]
-    message = _json_object(payload, topic)
+    message = _json_object(payload, topic, numbers_as_text=topic not in TOPIC_SCHEMAS)  # verbatim: checked only
     if topic != "estop":
         _time_field(message, topic)
     transforms = frame_transforms(message, topic) if topic in _FRAME_SOURCES else []
@@ -667,6 +684,7 @@ class SessionWriter:
 
 __all__ = [
     "FOXGLOVE_SCHEMAS",
+    "TF_SOURCE_TOPICS",
     "TF_TOPIC",
     "TOPIC_SCHEMAS",
     "US_IMAGE_FRAME",
@@ -684,7 +702,7 @@ __all__ = [
     "point_cloud",
     "pose_in_frame",
     "quaternion_from_rotation",
-    "raw_image",
+    "raw_image_json",
     "rus_schema",
     "transform_from_matrix",
 ]
