@@ -31,6 +31,7 @@ from rus_service.seed_paper import SWEEP_FORCE_N, SWEEP_SPEED_M_S
 SHOULDER_BASE_M = (0.0, 0.0, DH_D_M[0])
 TOOL_TIP_REACH_M = DH_D_M[2] + DH_D_M[4] + DH_D_M[6] + FT_SENSOR_HEIGHT_M + max(TOOL_LENGTH_M.values())
 WATCHDOG_RANGE_S = (0.001, 1.0)  # every watchdog timeout: at least one 1 kHz cycle, at most 1 s
+CONTROL_RATE_HZ = 1000.0  # the control loop's rate, one cycle per FRI message (1 ms)
 PAUSE_TIMEOUT_RANGE_S = (1.0, 300.0)  # [control] pause_timeout_s: the longest a paused session may hold
 
 
@@ -40,7 +41,9 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class PublishSection:
-    state_rate_hz: float = 100.0  # joints, tool pose, wrench, safety
+    # joints, tool pose, wrench, safety, in robot time: every (CONTROL_RATE_HZ / state_rate_hz)-th control cycle,
+    # so the rate must divide the control rate (1000 / n Hz)
+    state_rate_hz: float = 100.0
     # ultrasound frames on the bus, at most (the recorder keeps what it gets): the procedure takes its frames at
     # 10 Hz of robot time, so the cap stands above that, or it would drop the frames its timing jitter brings closer
     image_rate_hz: float = 20.0
@@ -342,6 +345,13 @@ def checked(cfg: Config) -> Config:
         raise ConfigError(
             f"auth.hold_timeout_s: {cfg.auth.hold_timeout_s} s is longer than control.pause_timeout_s "
             f"({c.pause_timeout_s} s), which would retract a held session first"
+        )
+    cycles = CONTROL_RATE_HZ / cfg.publish.state_rate_hz
+    if abs(cycles - round(cycles)) > 1e-9:
+        raise ConfigError(
+            f"publish.state_rate_hz: {cfg.publish.state_rate_hz} Hz does not divide the {CONTROL_RATE_HZ:.0f} Hz "
+            f"control rate (the state is published every n-th cycle: {CONTROL_RATE_HZ:.0f} / n Hz, for example "
+            f"{CONTROL_RATE_HZ / math.floor(cycles):g} or {CONTROL_RATE_HZ / math.ceil(cycles):g})"
         )
     if cfg.sim.transport not in _CHOICES["sim.transport"]:
         raise ConfigError(f"sim.transport: must be one of {list(_CHOICES['sim.transport'])}, got {cfg.sim.transport!r}")

@@ -55,7 +55,7 @@ from rus_service.bus import (
     open_session,
     subscribe_estop,
 )
-from rus_service.config import Config
+from rus_service.config import CONTROL_RATE_HZ, Config
 from rus_service.lease import Lease, LeaseRefused
 from rus_service.lifecycle import DeviceHealth, ProcessSupervisor, SessionOutcome, SessionOutcomes, claim_run
 from rus_service.perception.ultrasound import T_probe_image
@@ -76,7 +76,6 @@ from rus_service.session_factory import SessionFactory
 from rus_service.session_types import SessionFault, SessionOptions
 from rus_service.template_bundle import TemplateBundle
 
-STATE_EVERY_CYCLES = 10  # joints, tool pose, wrench, safety at 100 Hz of robot time
 CONTROL_BATCH_CYCLES = 100  # the 1 kHz control data in 10 Hz batches
 # what the session thread queued is put in 50 Hz bursts: every put wakes Zenoh's transmit thread and the
 # subscribers' (the recorder's) on this host, so fewer, fuller wake-ups leave the session thread more CPU;
@@ -168,6 +167,8 @@ class Daemon:
         self._pause_seen: Transition | None = None  # the PAUSED transition `_bound_hold` times, and since when
         self._paused_at = 0.0
         self.config = config
+        # joints, tool pose, wrench and safety every n-th control cycle ([publish] state_rate_hz, checked to divide it)
+        self._state_every_cycles = max(1, round(CONTROL_RATE_HZ / config.publish.state_rate_hz))
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.run_id = claim_run(self.out_dir)  # this start's session folders and logs: never an earlier one's
@@ -536,7 +537,7 @@ class Daemon:
         if self._cycle % CONTROL_BATCH_CYCLES == 0:
             batch.append((self.pubs["control"], {"t_s": snap.t_s, **b}))
             self._control_batch = {}
-        if self._cycle % STATE_EVERY_CYCLES == 0:
+        if self._cycle % self._state_every_cycles == 0:
             batch += self._state_messages(snap, out)
         if batch:
             self.state_publisher.submit(batch)

@@ -58,6 +58,7 @@ def test_a_file_round_trip(tmp_path):
         ({"bus": "peer"}, "bus"),
         ({"bus": {"robto": "x"}}, "bus.robto"),
         ({"publish": {"image_rate_hz": 500.0}}, "publish.image_rate_hz"),
+        ({"publish": {"state_rate_hz": 30.0}}, "publish.state_rate_hz"),  # 33.3 cycles: not a whole number
     ],
 )
 def test_a_wrong_key_or_value_names_it(data, field):

@@ -6,9 +6,11 @@ import threading
 import time
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
-from bus_testnet import free_port
+from bus_testnet import free_port, wait_until
+from rus_service import bus_keys
 from rus_service import daemon as daemon_module
 from rus_service.config import Config
 from rus_service.daemon import Daemon
@@ -101,6 +103,45 @@ def test_a_device_the_factory_cannot_open_faults_the_session_under_its_own_name(
         outcome = d.outcomes.get(operation_id)
         assert outcome is not None and outcome.state == "FAULT" and "frame grabber /dev/video0" in outcome.reason
     finally:
+        d.shutdown()
+
+
+def test_the_state_goes_out_at_publish_state_rate_hz_of_robot_time(tmp_path):
+    """[publish] state_rate_hz = 50: 200 control cycles (0.2 s of robot time) put 10 joints messages on the bus,
+    every 20th cycle's, which a client receives over Zenoh."""
+    from types import SimpleNamespace
+
+    from rus_service.bus import decode_json
+    from rus_service.control.core import CycleOutput
+    from rus_service.operator_client import client_bus_config, connect, disconnect
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = Config()
+    cfg = replace(
+        cfg,
+        bus=replace(cfg.bus, listen=(endpoint,)),
+        recording=replace(cfg.recording, enabled=False),
+        publish=replace(cfg.publish, state_rate_hz=50.0),
+    )
+    d = Daemon(cfg, tmp_path, HardwareSessionFactory(cfg), insecure=True)
+    client = connect(client_bus_config(cfg.bus.robot, [endpoint]), timeout_s=30.0)
+    got: list[float] = []
+    sub = client.session.declare_subscriber(
+        bus_keys.topic_key(cfg.bus.robot, "joints"),
+        lambda sample: got.append(decode_json(sample.payload.to_bytes())["t_s"]),
+    )
+    try:
+        time.sleep(0.5)  # the subscription reaches the daemon's session
+        out = CycleOutput(np.zeros(7), np.eye(4), np.zeros(6), np.zeros(6), None)
+        for k in range(1, 201):
+            d._record_cycle(SimpleNamespace(t_s=k * 1e-3, q=np.zeros(7), tau_measured=np.zeros(7)), out)
+        d.state_publisher.flush()
+        assert wait_until(lambda: len(got) >= 10, timeout_s=10.0)
+        time.sleep(0.2)
+        assert got == pytest.approx([0.02 * i for i in range(1, 11)])
+    finally:
+        sub.undeclare()
+        disconnect(client)
         d.shutdown()
 
 
