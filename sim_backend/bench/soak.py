@@ -113,16 +113,19 @@ class _TimedFactory:
 
 
 def process_sample() -> dict:
-    """This process's resources now: RSS (MB), fds, Python and OS threads, children, /dev/shm segments."""
+    """This process's resources now: RSS (MB) and its file-backed or shared part (`rss_shared_mb`: mapped files,
+    libraries, shared memory; the rest is anonymous memory), fds, Python and OS threads, children, /dev/shm
+    segments."""
     with open("/proc/self/statm") as f:
-        rss_mb = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        _, resident, shared = (int(v) * os.sysconf("SC_PAGE_SIZE") / 2**20 for v in f.read().split()[:3])
     children = 0
     try:
         children = len(Path(f"/proc/self/task/{os.getpid()}/children").read_text().split())
     except OSError:
         pass
     return {
-        "rss_mb": round(rss_mb, 1),
+        "rss_mb": round(resident, 1),
+        "rss_shared_mb": round(shared, 1),
         "fds": len(os.listdir("/proc/self/fd")),
         "threads": threading.active_count(),
         "os_threads": len(os.listdir("/proc/self/task")),
