@@ -310,6 +310,29 @@ def cmd_eval_budget(args) -> int:
     return 0
 
 
+def cmd_eval_speed(args) -> int:
+    from sim_backend.eval.speed_eval import curve_table, eval_speed
+
+    result = eval_speed(
+        fidelity_of(args),
+        speeds_mm_s=[v for v in args.speeds_mm_s.split(",") if v],
+        lines=args.lines,
+        length_mm=args.length_mm,
+        trials=args.trials,
+        session_lines=args.session_lines,
+        length_fraction=args.length_fraction,
+        seed=args.seed,
+        workers=args.workers,
+        parts=[p for p in args.parts.split(",") if p],
+        log=lambda text: print(text, file=sys.stderr),
+    )
+    if args.json:
+        _print_json(result)
+    else:
+        print(curve_table(result))
+    return 0
+
+
 def cmd_eval_campaign(args) -> int:
     from sim_backend.campaign.executors import make_executor
     from sim_backend.campaign.runner import run_campaign
@@ -403,6 +426,25 @@ def register_planning(groups: dict) -> None:
     )
     p.add_argument("--parts", default="bone,registration", help="bone, registration or both (comma-separated)")
     p.set_defaults(func=cmd_eval_budget)
+    p = groups["eval"].add_parser(
+        "speed",
+        help="sweep speed against accuracy: bone accuracy, registration and the tactile stage's robot time "
+        "per speed, and the fastest speed still beating the paper",
+    )
+    p.add_argument("--json", action="store_true", help="print JSON (default: a table)")
+    p.add_argument("--fidelity", default="bench", help="the cell's profile (default bench): ideal, bench or a file")
+    p.add_argument("--speeds-mm-s", default="2.5,5,7.5,10,12.5,15", help="comma-separated sweep speeds, mm/s")
+    p.add_argument("--lines", type=int, default=3, help="held-out bone lines per phantom (A, B, stiff) per speed")
+    p.add_argument("--length-mm", type=float, default=100.0, help="length of the bone lines, mm")
+    p.add_argument("--trials", type=int, default=2, help="registration trials (phantom C at random poses) per speed")
+    p.add_argument("--session-lines", type=int, default=8, help="the session's rib lines (the first N of 8)")
+    p.add_argument(
+        "--length-fraction", type=float, default=1.0, help="share of each session line swept, about its middle"
+    )
+    p.add_argument("--seed", type=int, default=1_900_000, help="first registration seed (held-out range)")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--parts", default="bone,registration", help="bone, registration or both (comma-separated)")
+    p.set_defaults(func=cmd_eval_speed)
     p = groups["eval"].add_parser(
         "campaign",
         help="a campaign of seeded trials over a phantom distribution and "

@@ -24,7 +24,7 @@ from sim_backend.eval.trials import Guarded, split_failures
 
 
 def _tactile_trial(args) -> dict:
-    phantom, seed, template_phantom, fidelity = args
+    phantom, seed, template_phantom, fidelity, tactile = args
     from rus_service.perception.shipped import load_shipped_classifier
     from rus_service.planning.cpd import RegistrationRefused
     from rus_service.procedure import ScanProcedure
@@ -37,7 +37,10 @@ def _tactile_trial(args) -> dict:
 
     template = annotate_template(build_template_bundle(template_phantom), fidelity, seed)
     cell, runner, devices = build_sim_session(phantom, seed, fidelity=fidelity)
-    proc = ScanProcedure(runner, devices, template, ScanStateMachine(), classifier=load_shipped_classifier())
+    options, scan_template = (None, None) if tactile is None else (tactile.session_options(), tactile.scan_template())
+    proc = ScanProcedure(
+        runner, devices, template, ScanStateMachine(), options, scan_template, classifier=load_shipped_classifier()
+    )
     out = {"seed": seed}
     t0 = time.perf_counter()
     proc.prepare()
@@ -45,10 +48,16 @@ def _tactile_trial(args) -> dict:
         lines = proc.plan_tactile()
     except SessionFault as exc:  # the motion plan refused: nothing moved
         return {**out, "plan_refused": str(exc)}
+    t_robot = proc.runner.t_s
     proc.tactile_sweeps(lines)
+    out["tactile_robot_s"] = proc.runner.t_s - t_robot
     proc.sternum_sweeps()
+    out["sternum_robot_s"] = proc.runner.t_s - t_robot - out["tactile_robot_s"]
     all_rib = list(proc.result.rib_sweeps)
-    for name, drop in (("full", None), ("partial", int(np.random.default_rng(seed).integers(len(all_rib))))):
+    runs = [("full", None)]
+    if len(all_rib) > 1:  # the paper's 7-of-8 protocol: the same sweeps without one random line
+        runs.append(("partial", int(np.random.default_rng(seed).integers(len(all_rib)))))
+    for name, drop in runs:
         proc.result.rib_sweeps = all_rib if drop is None else all_rib[:drop] + all_rib[drop + 1 :]
         try:
             proc.build_cloud()
@@ -94,18 +103,22 @@ def _failures(results: list, failed: list[dict], trials: int) -> dict:
     }
 
 
-def eval_registration_cell(phantom: str = "C", trials: int = 4, seed: int = 0, workers: int = 2, fidelity=None) -> dict:
-    """fidelity: the cells' profile (sim_backend/fidelity: a name, file or profile; None: ideal)."""
+def eval_registration_cell(
+    phantom: str = "C", trials: int = 4, seed: int = 0, workers: int = 2, fidelity=None, tactile=None
+) -> dict:
+    """fidelity: the cells' profile (sim_backend/fidelity: a name, file or profile; None: ideal); tactile: the
+    tactile stage's speed and lines (sim_backend.eval.speed_eval.TactileOptions; None: the session's defaults).
+    `tactile_robot_s` / `sternum_robot_s`: robot time of the rib lines / the sternum paths (mean, max), s."""
     from sim_backend.fidelity.profile import load_profile
 
     profile = load_profile(fidelity)
     ran, failed = split_failures(
-        _pool_map(_tactile_trial, [(phantom, seed + k, phantom, profile) for k in range(trials)], workers)
+        _pool_map(_tactile_trial, [(phantom, seed + k, phantom, profile, tactile) for k in range(trials)], workers)
     )
     results = [r for r in ran if "plan_refused" not in r]
     full = [r["full"] for r in results]
     ok = [f for f in full if f.get("refused") is None]
-    partial = [r["partial"] for r in results if r["partial"].get("refused") is None]
+    partial = [r["partial"] for r in results if "partial" in r and r["partial"].get("refused") is None]
     silent = [f for f in ok if f["registration"]["translation_mm"] > 5.0 or f["registration"]["rotation_deg"] > 2.0]
     return {
         "mode": "cell",
@@ -129,6 +142,8 @@ def eval_registration_cell(phantom: str = "C", trials: int = 4, seed: int = 0, w
         },
         "failures": len(full) - len(ok),
         "silent_failures": len(silent),
+        "tactile_robot_s": _stats(r["tactile_robot_s"] for r in results),
+        "sternum_robot_s": _stats(r["sternum_robot_s"] for r in results),
         "register_s_p50": float(np.median([f["register_s"] for f in ok])) if ok else None,
         "scan_s_p50": float(np.median([r["scan_s"] for r in results])) if results else None,
         "paper": PAPER,
