@@ -19,7 +19,7 @@ def _print_json(doc: dict) -> None:
 def cmd_train_bone(args) -> int:
     from sim_backend.training.bone_training import TrainingRecipe, train_bone
 
-    recipe = TrainingRecipe(seed=args.seed, n_lines=args.lines, epochs=args.epochs)
+    recipe = TrainingRecipe(seed=args.seed, n_lines=args.lines, epochs=args.epochs, fidelity=args.fidelity)
     summary = train_bone(
         recipe,
         Path(args.out),
@@ -96,6 +96,12 @@ def register_perception(groups: dict) -> None:
     p.add_argument("--epochs", type=int, default=24)
     p.add_argument("--workers", type=int, default=2, help="simulation processes")
     p.add_argument("--data-cache", default=None, help=".npz of the simulated lines: read if present, else written")
+    p.add_argument(
+        "--fidelity",
+        default="bench",
+        help="profile whose ranges the lines' error sources span, from the ideal cell to it (default bench; "
+        "ideal: no error source randomised)",
+    )
     p.set_defaults(func=cmd_train_bone)
 
     p = groups["eval"].add_parser("bone", help="bone detection on held-out phantoms A, B, stiff: network vs baseline")

@@ -1,7 +1,9 @@
 """`rus train bone --seed S --out FILE`: simulate the training set, train BoneNet, save the weights.
 
 Recipe (`TrainingRecipe`, stored in the weights' metadata): `n_lines` randomised 100 mm sweeps of
-data set `seed` (sim_backend/training/training_data.py), each cut into the network's windows
+data set `seed` (sim_backend/training/training_data.py: random phantom geometry and stiffness, random sweep
+conditions, and each line's error sources drawn between the ideal cell and the `fidelity` profile, default
+bench: sim_backend/training/fidelity_random.py), each cut into the network's windows
 plus `crops_per_line` random crops (a stretch of the line starting at a random sample, at least
 half a window long, windowed like a line of that length: it shows the network bone sections at
 other positions in the window and line ends where they really occur), then `epochs` of Adam on
@@ -24,6 +26,7 @@ import numpy as np
 
 from rus_service.perception.bone_net import BoneClassifier, train_bone_classifier
 from rus_service.perception.tactile_signal import TactilePreprocessing, four_class_labels, sweep_windows
+from sim_backend.fidelity.profile import load_profile
 from sim_backend.training.training_data import (
     LabelledLine,
     TrainingSet,
@@ -32,6 +35,9 @@ from sim_backend.training.training_data import (
     save_training_set,
     windows_from_lines,
 )
+
+# the ideal profile's digest: a data cache written before fidelity profiles holds lines of the ideal cell
+IDEAL_DIGEST = load_profile("ideal").digest()
 
 
 @dataclass(frozen=True)
@@ -44,6 +50,7 @@ class TrainingRecipe:
     epochs: int = 24
     batch_size: int = 32
     learning_rate: float = 3e-3
+    fidelity: str = "bench"  # the profile whose ranges the lines' error sources span (name or file)
 
     def __post_init__(self) -> None:
         for name in ("n_lines", "epochs", "batch_size"):
@@ -126,15 +133,17 @@ def train_bone(
     out = Path(out)
     t0 = time.perf_counter()
     cache = Path(data_cache) if data_cache is not None else None
+    profile = load_profile(recipe.fidelity)
     if cache is not None and cache.is_file():
         data = load_training_set(cache)
-        if data.meta.get("seed") != recipe.seed or data.meta.get("n_lines") != recipe.n_lines:
+        held = (data.meta.get("seed"), data.meta.get("n_lines"), data.meta.get("fidelity_digest", IDEAL_DIGEST))
+        if held != (recipe.seed, recipe.n_lines, profile.digest()):
             raise ValueError(
-                f"data_cache: {cache} holds seed {data.meta.get('seed')} / {data.meta.get('n_lines')} "
-                f"lines, the recipe asks for seed {recipe.seed} / {recipe.n_lines}"
+                f"data_cache: {cache} holds seed {held[0]} / {held[1]} lines / fidelity {held[2]}, "
+                f"the recipe asks for seed {recipe.seed} / {recipe.n_lines} / {profile.name} {profile.digest()}"
             )
     else:
-        data = generate_training_set(recipe.seed, recipe.n_lines, workers=workers, prep=prep)
+        data = generate_training_set(recipe.seed, recipe.n_lines, workers=workers, prep=prep, fidelity=profile)
         if cache is not None:
             save_training_set(data, cache)
     t_data = time.perf_counter() - t0
@@ -155,6 +164,7 @@ def train_bone(
         {
             "recipe": asdict(recipe),
             "data_sha256": dataset_sha256(data),
+            "fidelity_digest": profile.digest(),
             "completed_lines": data.meta["completed_lines"],
             "final_train_loss": history["train_loss"][-1],
         }
@@ -168,5 +178,6 @@ def train_bone(
         "data_s": t_data,
         "train_s": t_train,
         "train_loss": history["train_loss"],
+        "fidelity": {"name": profile.name, "digest": profile.digest()},
         **{k: classifier.metadata[k] for k in ("data_sha256", "weights_sha256", "completed_lines")},
     }

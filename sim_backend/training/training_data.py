@@ -9,7 +9,8 @@ positions, and the signal is cut into the network's windows with the four-class 
 
 A training line `i` of data set seed `S` uses line seed `S * LINES_PER_DATASET_SEED + i` (in
 `TRAIN_SEEDS`) for everything random about it: the phantom spec, the cell (surface waves, stiffness
-field, F/T noise) and the sweep conditions. Lines are simulated in parallel worker processes
+field, F/T noise), the sweep conditions and, trained for a fidelity profile, the line's error sources
+between the ideal cell and that profile (sim_backend/training/fidelity_random.py). Lines are simulated in parallel worker processes
 (multiprocessing, spawn); each depends only on its own seed, so the data set is identical for any
 worker count.
 
@@ -118,9 +119,12 @@ def simulate_lines(
     return out
 
 
-def training_jobs(seed: int, n_lines: int, length_m: float = LINE_LENGTH_M) -> list[LineJob]:
-    """The jobs of training data set `seed`: one randomised phantom and randomised sweep per line."""
+def training_jobs(seed: int, n_lines: int, length_m: float = LINE_LENGTH_M, fidelity=None) -> list[LineJob]:
+    """The jobs of training data set `seed`: one randomised phantom and randomised sweep per line, and (with a
+    fidelity profile: name, file or profile; None: ideal) the line's error sources drawn between the ideal cell
+    and that profile (sim_backend/training/fidelity_random.py)."""
     from sim_backend.cell.phantom_random import check_seed, random_phantom_spec, random_sweep_conditions
+    from sim_backend.training.fidelity_random import randomised_profile
 
     if not 1 <= n_lines <= LINES_PER_DATASET_SEED:
         raise ValueError(f"n_lines: must be in 1..{LINES_PER_DATASET_SEED}, got {n_lines!r}")
@@ -128,7 +132,8 @@ def training_jobs(seed: int, n_lines: int, length_m: float = LINE_LENGTH_M) -> l
     for i in range(n_lines):
         line_seed = check_seed(int(seed) * LINES_PER_DATASET_SEED + i, "train")
         spec = random_phantom_spec(line_seed)
-        jobs.append(LineJob(spec, line_seed, random_sweep_conditions(line_seed, spec, length_m)))
+        profile = randomised_profile(fidelity, line_seed)
+        jobs.append(LineJob(spec, line_seed, random_sweep_conditions(line_seed, spec, length_m), profile))
     return jobs
 
 
@@ -163,9 +168,14 @@ def generate_training_set(
     workers: int = 2,
     length_m: float = LINE_LENGTH_M,
     prep: TactilePreprocessing = TactilePreprocessing(),
+    fidelity=None,
 ) -> TrainingSet:
-    """Simulate and label data set `seed` (n_lines randomised sweeps of length_m, m)."""
-    jobs = training_jobs(seed, n_lines, length_m)
+    """Simulate and label data set `seed` (n_lines randomised sweeps of length_m, m; their error sources
+    randomised over the `fidelity` profile's ranges, None: the ideal cell)."""
+    from sim_backend.fidelity.profile import load_profile
+
+    profile = load_profile(fidelity)
+    jobs = training_jobs(seed, n_lines, length_m, profile)
     lines = simulate_lines(jobs, workers, prep.spacing_m)
     outcomes = [line.outcome for line in lines]
     meta = {
@@ -175,6 +185,8 @@ def generate_training_set(
         "completed_lines": int(sum(o == "done" for o in outcomes)),
         "failed": {str(j.cell_seed): o for j, o in zip(jobs, outcomes) if o != "done"},
         "spacing_m": prep.spacing_m,
+        "fidelity": profile.name,
+        "fidelity_digest": profile.digest(),
     }
     return TrainingSet(lines, np.array([j.cell_seed for j in jobs]), meta)
 

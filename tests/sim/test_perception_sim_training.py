@@ -123,7 +123,7 @@ def test_train_bone_is_bit_reproducible_from_the_same_data(tiny_set, tmp_path):
 
     cache = tmp_path / "lines.npz"
     save_training_set(tiny_set, cache)
-    recipe = TrainingRecipe(seed=0, n_lines=2, crops_per_line=2, epochs=1)
+    recipe = TrainingRecipe(seed=0, n_lines=2, crops_per_line=2, epochs=1, fidelity="ideal")
     a = train_bone(recipe, tmp_path / "a.pt", data_cache=cache)
     b = train_bone(recipe, tmp_path / "b.pt", data_cache=cache)
     assert a["weights_sha256"] == b["weights_sha256"] and a["data_sha256"] == b["data_sha256"]
@@ -133,4 +133,6 @@ def test_train_bone_is_bit_reproducible_from_the_same_data(tiny_set, tmp_path):
     assert weights_sha256(loaded) == a["weights_sha256"]
     assert a["n_windows"] == 2  # 40 mm lines are too short for crops (half a window)
     with pytest.raises(ValueError, match="data_cache"):
-        train_bone(TrainingRecipe(seed=1, n_lines=2, epochs=1), tmp_path / "c.pt", data_cache=cache)
+        train_bone(TrainingRecipe(seed=1, n_lines=2, epochs=1, fidelity="ideal"), tmp_path / "c.pt", data_cache=cache)
+    with pytest.raises(ValueError, match="data_cache"):  # lines of the ideal cell are no bench training set
+        train_bone(TrainingRecipe(seed=0, n_lines=2, epochs=1), tmp_path / "d.pt", data_cache=cache)
