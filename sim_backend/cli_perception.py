@@ -45,17 +45,17 @@ def cmd_eval_bone(args) -> int:
 
     profile = fidelity_of(args)
     classifier = BoneClassifier.load(args.weights) if args.weights else load_shipped_classifier()
-    # the cache holds lines of the ideal cell only
-    cache = Path(args.lines_cache) if args.lines_cache and args.phantom is None and profile.name == "ideal" else None
+    # the cache holds the presets' lines of one profile (its digest checked)
+    cache = Path(args.lines_cache) if args.lines_cache and args.phantom is None else None
     failures: list = []
     if cache is not None and cache.is_file():
-        lines = load_eval_lines(cache)
+        lines = load_eval_lines(cache, profile)
     else:
         lines = simulate_eval_lines(
             args.phantom, n_lines=args.lines, workers=args.workers, failures=failures, fidelity=profile
         )
         if cache is not None and not failures:
-            save_eval_lines(cache, lines)
+            save_eval_lines(cache, lines, profile)
     result = evaluate_bone(classifier, lines)
     result["trial_failures"] = failures
     result["fidelity"] = profile.meta()
@@ -113,7 +113,7 @@ def register_perception(groups: dict) -> None:
     p.add_argument(
         "--lines-cache",
         default=None,
-        help=".npz of the simulated held-out lines: read if present, else written (presets only, ideal fidelity only)",
+        help=".npz of the simulated held-out lines: read if present (of the same --fidelity), else written (presets only)",
     )
     add_fidelity_flag(p)
     p.set_defaults(func=cmd_eval_bone)

@@ -161,14 +161,25 @@ def simulate_eval_lines(
     return out
 
 
-def save_eval_lines(path: str | Path, phantoms: dict[str, list[LabelledLine]]) -> None:
-    """Cache simulated held-out lines {phantom name: lines} to an .npz (see training_data.save_lines)."""
+def save_eval_lines(path: str | Path, phantoms: dict[str, list[LabelledLine]], fidelity=None) -> None:
+    """Cache simulated held-out lines {phantom name: lines} of the cells of profile `fidelity` (None: ideal) to an
+    .npz (see training_data.save_lines); the profile's digest goes with them."""
+    from sim_backend.fidelity.profile import load_profile
+
     lines = [line for ls in phantoms.values() for line in ls]
-    save_lines(path, lines, np.arange(len(lines)), {"phantoms": {k: len(v) for k, v in phantoms.items()}})
+    meta = {"phantoms": {k: len(v) for k, v in phantoms.items()}, "fidelity_digest": load_profile(fidelity).digest()}
+    save_lines(path, lines, np.arange(len(lines)), meta)
 
 
-def load_eval_lines(path: str | Path) -> dict[str, list[LabelledLine]]:
+def load_eval_lines(path: str | Path, fidelity=None) -> dict[str, list[LabelledLine]]:
+    """The cached lines of `save_eval_lines`; ValueError naming lines_cache when they were simulated with another
+    profile than `fidelity` (None: ideal; a cache without a digest holds lines of the ideal cell)."""
+    from sim_backend.fidelity.profile import load_profile
+
     lines, _, meta = load_lines(path)
+    want, held = load_profile(fidelity).digest(), meta.get("fidelity_digest", load_profile("ideal").digest())
+    if held != want:
+        raise ValueError(f"lines_cache: {path} holds lines of fidelity {held}, not of the profile asked for ({want})")
     out, k = {}, 0
     for name, n in meta["phantoms"].items():
         out[name] = lines[k : k + n]

@@ -1,4 +1,5 @@
-"""Training lines randomised over a fidelity profile's ranges (sim_backend/training/fidelity_random.py)."""
+"""Training lines randomised over a fidelity profile's ranges (sim_backend/training/fidelity_random.py), and
+cached evaluation lines tied to their profile."""
 
 import numpy as np
 import pytest
@@ -39,6 +40,18 @@ def test_every_source_lies_between_ideal_and_the_profile_and_is_at_the_profile_o
     noise = np.array([d.si("ft.noise_std_force")[2] for d in draws])
     between = (noise > IDEAL.si("ft.noise_std_force")[2]) & (noise < BENCH.si("ft.noise_std_force")[2])
     assert between.mean() > 0.3 and (noise == BENCH.si("ft.noise_std_force")[2]).mean() > 0.3
+
+
+def test_cached_eval_lines_are_refused_for_another_profile(tmp_path):
+    from sim_backend.eval.bone_eval import load_eval_lines, save_eval_lines
+    from sim_backend.training.training_data import LabelledLine
+
+    line = LabelledLine(np.linspace(0, 1e-3, 50), np.arange(50) > 20, "done", 0.25e-3)
+    save_eval_lines(tmp_path / "bench.npz", {"A": [line]}, BENCH)
+    back = load_eval_lines(tmp_path / "bench.npz", "bench")
+    np.testing.assert_array_equal(back["A"][0].depth_m, line.depth_m)
+    with pytest.raises(ValueError, match="^lines_cache:"):
+        load_eval_lines(tmp_path / "bench.npz")  # ideal
 
 
 @pytest.mark.slow
