@@ -313,15 +313,19 @@ def cmd_eval_budget(args) -> int:
 def cmd_eval_speed(args) -> int:
     from sim_backend.eval.speed_eval import curve_table, eval_speed
 
+    given = {}  # the speeds and the seed default to eval_speed's
+    if args.speeds_mm_s is not None:
+        given["speeds_mm_s"] = [v for v in args.speeds_mm_s.split(",") if v]
+    if args.seed is not None:
+        given["seed"] = args.seed
     result = eval_speed(
         fidelity_of(args),
-        speeds_mm_s=[v for v in args.speeds_mm_s.split(",") if v],
+        **given,
         lines=args.lines,
         length_mm=args.length_mm,
         trials=args.trials,
         session_lines=args.session_lines,
         length_fraction=args.length_fraction,
-        seed=args.seed,
         workers=args.workers,
         parts=[p for p in args.parts.split(",") if p],
         log=lambda text: print(text, file=sys.stderr),
@@ -433,7 +437,7 @@ def register_planning(groups: dict) -> None:
     )
     p.add_argument("--json", action="store_true", help="print JSON (default: a table)")
     p.add_argument("--fidelity", default="bench", help="the cell's profile (default bench): ideal, bench or a file")
-    p.add_argument("--speeds-mm-s", default="2.5,5,7.5,10,12.5,15", help="comma-separated sweep speeds, mm/s")
+    p.add_argument("--speeds-mm-s", default=None, help="comma-separated sweep speeds, mm/s (default 2.5,5,...,15)")
     p.add_argument("--lines", type=int, default=3, help="held-out bone lines per phantom (A, B, stiff) per speed")
     p.add_argument("--length-mm", type=float, default=100.0, help="length of the bone lines, mm")
     p.add_argument("--trials", type=int, default=2, help="registration trials (phantom C at random poses) per speed")
@@ -441,7 +445,7 @@ def register_planning(groups: dict) -> None:
     p.add_argument(
         "--length-fraction", type=float, default=1.0, help="share of each session line swept, about its middle"
     )
-    p.add_argument("--seed", type=int, default=1_900_000, help="first registration seed (held-out range)")
+    p.add_argument("--seed", type=int, default=None, help="first registration seed (default 1900000, held out)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--parts", default="bone,registration", help="bone, registration or both (comma-separated)")
     p.set_defaults(func=cmd_eval_speed)

@@ -30,6 +30,8 @@ import math
 import time
 from dataclasses import dataclass, replace
 
+import numpy as np
+
 from rus_service.planning.scan_template import ScanTemplate, TemplateLine, load_scan_template
 from rus_service.seed_paper import PAPER, SWEEP_SPEED_M_S
 from rus_service.session_types import SessionOptions
@@ -53,8 +55,9 @@ REGISTRATION_SEED = 1_900_000
 
 @dataclass(frozen=True)
 class TactileOptions:
-    """The tactile stage of a session: sweep speed (m/s), how many of the template's parallel lines (the first
-    `lines`), and the share of each template line's length swept, about its middle (1: the whole line)."""
+    """The tactile stage of a session: sweep speed (m/s), how many of the template's parallel lines (`lines`,
+    spread evenly over both sides of the sternum: 2 are the outermost, 4 every other line), and the share of each
+    template line's length swept, about its middle (1: the whole line)."""
 
     speed_m_s: float = SWEEP_SPEED_M_S
     lines: int = 8
@@ -70,11 +73,15 @@ class TactileOptions:
             raise ValueError(f"length_fraction: must be in 0.3..1, got {self.length_fraction!r}")
 
     def session_options(self) -> SessionOptions:
-        return SessionOptions(speed_m_s=self.speed_m_s, lines=self.lines)
+        return SessionOptions(speed_m_s=self.speed_m_s)
 
     def scan_template(self) -> ScanTemplate:
-        """The packaged template with every parallel line cut to `length_fraction` about its middle."""
-        return shortened(load_scan_template(), self.length_fraction)
+        """The packaged template with `lines` of its parallel lines, each cut to `length_fraction` about its
+        middle."""
+        template = load_scan_template()
+        parallel = [line.name for line in template.of_kind("parallel")]
+        keep = {parallel[int(round(k))] for k in np.linspace(0, len(parallel) - 1, min(self.lines, len(parallel)))}
+        return shortened(template.without(*(n for n in parallel if n not in keep)), self.length_fraction)
 
 
 def shortened(template: ScanTemplate, fraction: float) -> ScanTemplate:

@@ -50,8 +50,12 @@ def test_speeds_are_sorted_and_tactile_options_checked():
     assert check_speeds(["10", 2.5]) == [2.5, 10.0]
     with pytest.raises(ValueError, match="^speed_m_s:"):
         TactileOptions(speed_m_s=0.1)
-    options = TactileOptions(speed_m_s=0.01, lines=5).session_options()
-    assert (options.speed_m_s, options.lines) == (0.01, 5)
+    tactile = TactileOptions(speed_m_s=0.01, lines=4)
+    assert tactile.session_options().speed_m_s == 0.01
+    kept = [line.name for line in tactile.scan_template().of_kind("parallel")]
+    assert kept == ["P1", "P3", "P6", "P8"]  # both sides of the sternum
+    assert [line.name for line in TactileOptions(lines=2).scan_template().of_kind("parallel")] == ["P1", "P8"]
+    assert TactileOptions().scan_template() == load_scan_template()
 
 
 def test_shortened_lines_keep_their_middle_and_direction():
