@@ -98,9 +98,9 @@ def register_perception(groups: dict) -> None:
     p.add_argument("--data-cache", default=None, help=".npz of the simulated lines: read if present, else written")
     p.add_argument(
         "--fidelity",
-        default="bench",
-        help="profile whose ranges the lines' error sources span, from the ideal cell to it (default bench; "
-        "ideal: no error source randomised)",
+        default="ideal",
+        help="profile whose ranges the lines' error sources span, from the ideal cell to it, e.g. bench "
+        "(default ideal: no error source randomised, the recipe of the shipped weights)",
     )
     p.set_defaults(func=cmd_train_bone)
 

@@ -2,8 +2,8 @@
 
 Recipe (`TrainingRecipe`, stored in the weights' metadata): `n_lines` randomised 100 mm sweeps of
 data set `seed` (sim_backend/training/training_data.py: random phantom geometry and stiffness, random sweep
-conditions, and each line's error sources drawn between the ideal cell and the `fidelity` profile, default
-bench: sim_backend/training/fidelity_random.py), each cut into the network's windows
+conditions, and each line's error sources drawn between the ideal cell and the `fidelity` profile, e.g.
+bench: sim_backend/training/fidelity_random.py; default ideal, no error source randomised), each cut into the network's windows
 plus `crops_per_line` random crops (a stretch of the line starting at a random sample, at least
 half a window long, windowed like a line of that length: it shows the network bone sections at
 other positions in the window and line ends where they really occur), then `epochs` of Adam on
@@ -50,7 +50,9 @@ class TrainingRecipe:
     epochs: int = 24
     batch_size: int = 32
     learning_rate: float = 3e-3
-    fidelity: str = "bench"  # the profile whose ranges the lines' error sources span (name or file)
+    # the profile whose ranges the lines' error sources span (name or file); "ideal": none randomised, the
+    # recipe of the shipped weights
+    fidelity: str = "ideal"
 
     def __post_init__(self) -> None:
         for name in ("n_lines", "epochs", "batch_size"):

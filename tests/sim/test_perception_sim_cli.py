@@ -26,7 +26,7 @@ def _parser():
 def test_commands_parse():
     p = _parser()
     a = p.parse_args(["train", "bone", "--seed", "3", "--out", "w.pt"])
-    assert (a.func, a.seed, a.out, a.lines, a.data_cache, a.fidelity) == (cmd_train_bone, 3, "w.pt", 96, None, "bench")
+    assert (a.func, a.seed, a.out, a.lines, a.data_cache, a.fidelity) == (cmd_train_bone, 3, "w.pt", 96, None, "ideal")
     a = p.parse_args(["eval", "bone", "--json", "--phantom", "mine.toml"])
     assert (a.func, a.json, a.phantom, a.weights, a.lines) == (cmd_eval_bone, True, "mine.toml", None, 10)
     a = p.parse_args(["eval", "template", "--json"])

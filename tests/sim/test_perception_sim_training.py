@@ -135,4 +135,4 @@ def test_train_bone_is_bit_reproducible_from_the_same_data(tiny_set, tmp_path):
     with pytest.raises(ValueError, match="data_cache"):
         train_bone(TrainingRecipe(seed=1, n_lines=2, epochs=1, fidelity="ideal"), tmp_path / "c.pt", data_cache=cache)
     with pytest.raises(ValueError, match="data_cache"):  # lines of the ideal cell are no bench training set
-        train_bone(TrainingRecipe(seed=0, n_lines=2, epochs=1), tmp_path / "d.pt", data_cache=cache)
+        train_bone(TrainingRecipe(seed=0, n_lines=2, epochs=1, fidelity="bench"), tmp_path / "d.pt", data_cache=cache)
