@@ -108,6 +108,7 @@ def test_the_fastest_speed_beating_the_paper():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
 def test_a_tiny_curve_on_the_bench_cell():
     """2 speeds, 1 short bone line per phantom, 1 registration trial with 4 half-length lines."""
     result = eval_speed(
