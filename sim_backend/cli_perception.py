@@ -19,7 +19,7 @@ def _print_json(doc: dict) -> None:
 def cmd_train_bone(args) -> int:
     from sim_backend.training.bone_training import TrainingRecipe, train_bone
 
-    recipe = TrainingRecipe(seed=args.seed, n_lines=args.lines, epochs=args.epochs)
+    recipe = TrainingRecipe(seed=args.seed, n_lines=args.lines, epochs=args.epochs, fidelity=args.fidelity)
     summary = train_bone(
         recipe,
         Path(args.out),
@@ -45,17 +45,17 @@ def cmd_eval_bone(args) -> int:
 
     profile = fidelity_of(args)
     classifier = BoneClassifier.load(args.weights) if args.weights else load_shipped_classifier()
-    # the cache holds lines of the ideal cell only
-    cache = Path(args.lines_cache) if args.lines_cache and args.phantom is None and profile.name == "ideal" else None
+    # the cache holds the presets' lines of one profile (its digest checked)
+    cache = Path(args.lines_cache) if args.lines_cache and args.phantom is None else None
     failures: list = []
     if cache is not None and cache.is_file():
-        lines = load_eval_lines(cache)
+        lines = load_eval_lines(cache, profile)
     else:
         lines = simulate_eval_lines(
             args.phantom, n_lines=args.lines, workers=args.workers, failures=failures, fidelity=profile
         )
         if cache is not None and not failures:
-            save_eval_lines(cache, lines)
+            save_eval_lines(cache, lines, profile)
     result = evaluate_bone(classifier, lines)
     result["trial_failures"] = failures
     result["fidelity"] = profile.meta()
@@ -96,6 +96,12 @@ def register_perception(groups: dict) -> None:
     p.add_argument("--epochs", type=int, default=24)
     p.add_argument("--workers", type=int, default=2, help="simulation processes")
     p.add_argument("--data-cache", default=None, help=".npz of the simulated lines: read if present, else written")
+    p.add_argument(
+        "--fidelity",
+        default="ideal",
+        help="profile whose ranges the lines' error sources span, from the ideal cell to it, e.g. bench "
+        "(default ideal: no error source randomised, the recipe of the shipped weights)",
+    )
     p.set_defaults(func=cmd_train_bone)
 
     p = groups["eval"].add_parser("bone", help="bone detection on held-out phantoms A, B, stiff: network vs baseline")
@@ -107,7 +113,7 @@ def register_perception(groups: dict) -> None:
     p.add_argument(
         "--lines-cache",
         default=None,
-        help=".npz of the simulated held-out lines: read if present, else written (presets only, ideal fidelity only)",
+        help=".npz of the simulated held-out lines: read if present (of the same --fidelity), else written (presets only)",
     )
     add_fidelity_flag(p)
     p.set_defaults(func=cmd_eval_bone)
