@@ -105,6 +105,10 @@ class ScanSection:
     image_offset_s: float = 0.268  # temporal calibration: image stream vs tracking
     force_offset_s: float = 0.032  # F/T stream vs tracking
     fan_l_adj_mm: float = 10.0  # seed paper's L_adj
+    # the tactile samples corrected to end-exhale by the respiration estimate (rus_service.perception.respiration);
+    # false: as measured (the estimate is still published on state/respiration)
+    respiration_compensation: bool = True
+    respiration_patch_mm: float = 25.0  # half size of the chest patch the estimate watches, about corner 0, mm
 
 
 @dataclass(frozen=True)
@@ -236,6 +240,7 @@ _RANGES = {
     "publish.image_rate_hz": (0.1, 60.0),
     "recording.flush_period_s": (0.05, 1.0),
     "scan.fan_l_adj_mm": (0.0, 30.0),
+    "scan.respiration_patch_mm": (10.0, 50.0),  # holds both edges and the surface inside a breath's motion
     "control.ft_timeout_s": (0.001, 0.1),
     "fri.receive_timeout_s": WATCHDOG_RANGE_S,
     "fri.realtime_priority": (0, 99),

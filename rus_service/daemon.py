@@ -77,6 +77,7 @@ from rus_service.session_types import SessionFault, SessionOptions
 from rus_service.template_bundle import TemplateBundle
 
 STATE_EVERY_CYCLES = 10  # joints, tool pose, wrench, safety at 100 Hz of robot time
+TRUTH_EVERY_CYCLES = 40  # a simulated cell's truth stream (SessionTruth.stream) at 25 Hz of robot time
 CONTROL_BATCH_CYCLES = 100  # the 1 kHz control data in 10 Hz batches
 # what the session thread queued is put in 50 Hz bursts: every put wakes Zenoh's transmit thread and the
 # subscribers' (the recorder's) on this host, so fewer, fuller wake-ups leave the session thread more CPU;
@@ -194,6 +195,7 @@ class Daemon:
         self._lock = threading.RLock()
         self._cycle = 0
         self._control_batch: dict[str, list] = {}
+        self._truth = None  # the running session's SessionTruth (simulation only): its stream is published
         self.session = open_session(config.bus)
         pub = lambda topic: TopicPublisher(self.session, self.robot, topic)  # noqa: E731
         self.pubs = {
@@ -211,6 +213,8 @@ class Daemon:
                 "path_mapped",
                 "events",
                 "audit",
+                "respiration",
+                "breathing_truth",
             )
         }
         self.state_publisher = DeferredPublisher()  # the session thread's 100 Hz state and control batches
@@ -538,6 +542,8 @@ class Daemon:
             self._control_batch = {}
         if self._cycle % STATE_EVERY_CYCLES == 0:
             batch += self._state_messages(snap, out)
+        if self._truth is not None and self._cycle % TRUTH_EVERY_CYCLES == 0:  # simulation only
+            batch += [(self.pubs[topic], msg) for topic, msg in self._truth.stream(snap.t_s)]
         if batch:
             self.state_publisher.submit(batch)
         if self._flush_at_submit:
@@ -967,6 +973,7 @@ class Daemon:
             rig = self.factory.open(seed, random_pose, put_state=self._put_if_due)
             self.event("info", "SESSION_RIG", json.dumps(rig.meta, default=str))  # e.g. the simulator's fidelity
             self._flush_at_submit = not rig.puts_state_while_waiting
+            self._truth = rig.truth
             runner = rig.runner
             self.tool = "indenter"
             runner.recorders.append(self._record_cycle)
@@ -984,6 +991,8 @@ class Daemon:
                 confirm_tool_change=self._confirm_tool,
                 on_progress=self._on_progress,
                 on_data=self._on_data,
+                respiration_compensation=self.config.scan.respiration_compensation,
+                respiration_patch_m=self.config.scan.respiration_patch_mm * 1e-3,
             )
             from rus_service.perception.shipped import load_shipped_classifier
 
@@ -991,6 +1000,7 @@ class Daemon:
                 runner, rig.devices, self.template, self.sm, options, classifier=load_shipped_classifier()
             )
             result = self.procedure.run()
+            self._truth = None  # the truth stream ends with the session (the rig's cell is not kept by it)
             self.state_publisher.flush()
             from rus_service.report import write_session_report
 

@@ -37,6 +37,7 @@ from rus_service.fan_policy import (
     tilted_band,
 )
 from rus_service.geometry.transforms import frame_from_corners, planar, transform_points
+from rus_service.perception.respiration import FRAME_PERIOD_CYCLES, PatchGeometry, RespirationEstimate
 from rus_service.perception.tactile_signal import BONE, ENTRANCE, EXIT, resample_sweep
 from rus_service.perception.ultrasound import classify_frame_view
 from rus_service.planning.cpd import RegistrationRefused, register_rigid_cpd
@@ -131,6 +132,8 @@ class ScanProcedure:
         self._plan_budget = None  # the session's PlanBudget (PLAN_TACTILE makes it, PLAN_US spends the rest)
         self._stage_t0 = 0.0
         self._stage_robot_t0 = 0.0
+        self.respiration: RespirationEstimate | None = None  # the tactile stage's (watch_breathing)
+        self._breathing_recorder = None
 
     # --- orchestration ------------------------------------------------------------------------------
 
@@ -356,12 +359,52 @@ class ScanProcedure:
             self.runner.checkpoint(self.runner.core.controller.T_base_tool_d)
             raise SessionFault(f"sweep {name} ended with {rec.outcome}")
         a = rec.arrays()
-        sweep = resample_sweep(a["p_base_tool"], a["axis_base_tool"], a["t_s"], a["wrench_tool"])
+        p_tip = a["p_base_tool"]
+        if self.options.respiration_compensation and self.respiration is not None and self.respiration.compensates():
+            # each sample where it was on the chest at end-exhale: the depth the classifier reads is then the
+            # indentation relative to the moving surface, and the cloud is at one respiratory phase
+            p_tip = p_tip - self.respiration.displacement(a["t_s"])
+            self.result.respiration.setdefault("compensated_lines", []).append(name)
+        sweep = resample_sweep(p_tip, a["axis_base_tool"], a["t_s"], a["wrench_tool"])
         detection = self.classifier.classify_depth(sweep.depth_m)
         self.result.signals.append((name, sweep.s_m, sweep.depth_m, detection.is_bone))
         return TactileSweep(sweep.p_tip, rib_extent(detection), name)
 
+    def watch_breathing(self) -> None:
+        """Start the respiration estimate on the devices' view of the chest (a patch about corner 0 of the scan
+        region, a frame every FRAME_PERIOD_CYCLES control cycles, the estimate published on
+        `state/respiration` every 30 frames); nothing when the devices do not show it (no chest_points_base)."""
+        chest = getattr(self.devices, "chest_points_base", None)
+        if chest is None or self._breathing_recorder is not None:
+            return
+        patch = PatchGeometry.from_corners(self.result.corners_base, half_size_m=self.options.respiration_patch_m)
+        estimate = self.respiration = RespirationEstimate(patch)
+        cycles = 0
+
+        def record(snap, out) -> None:
+            nonlocal cycles
+            cycles += 1
+            if cycles % FRAME_PERIOD_CYCLES:
+                return
+            estimate.push(snap.t_s, chest(patch.center_base, patch.half_size_m))
+            if estimate.frames % 30 == 0:
+                self.options.on_data("respiration", estimate.state(snap.t_s))
+
+        self._breathing_recorder = record
+        self.runner.runner.recorders.append(record)
+
+    def stop_watching_breathing(self) -> None:
+        """End the respiration estimate's frames; the result keeps its last state."""
+        record, self._breathing_recorder = self._breathing_recorder, None
+        if record is not None:
+            self.runner.runner.recorders.remove(record)
+        if self.respiration is not None:
+            state = self.respiration.state(self.runner.t_s)
+            self.result.respiration.update(state)
+            self.options.on_data("respiration", state)
+
     def tactile_sweeps(self, lines) -> None:
+        self.watch_breathing()
         model = self.runner.core.model
         for k, line in enumerate(lines):
             T0 = line.T_base_tool(0.0)
@@ -385,6 +428,7 @@ class ScanProcedure:
                 self._sweep_line(f"S{k + 1}", T0, w[-1] - w[0], float(np.linalg.norm(w[-1] - w[0])), path_base=w)
             )
             self.options.on_progress(ScanState.STERNUM_PATHS.value, (k + 1) / len(paths), f"sternum path S{k + 1} done")
+        self.stop_watching_breathing()
 
     def result_line_rotation(self, direction: np.ndarray) -> np.ndarray:
         z = -self._n_out

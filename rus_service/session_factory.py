@@ -38,6 +38,11 @@ class SessionTruth(Protocol):
 
     def report_truth(self, template: TemplateBundle, result) -> dict: ...
 
+    def stream(self, t_s: float) -> list[tuple[str, dict]]:
+        """(bus topic, message) of the cell's true state at robot time t_s, published by the daemon while a
+        session runs, for evaluation only (the simulator's `sim/` topics, e.g. breathing_truth)."""
+        ...
+
 
 @dataclass
 class SessionRig:

@@ -49,6 +49,10 @@ class SessionOptions:
     lines: int = 8  # how many of the eight parallel lines to sweep
     drop_lines: tuple[str, ...] = ()
     fan_l_adj_m: float = 0.010
+    # the tactile samples corrected by the respiration estimate to end-exhale (rus_service.perception.respiration;
+    # the estimate is made and published either way, where the devices show the chest: chest_points_base)
+    respiration_compensation: bool = True
+    respiration_patch_m: float = 0.025  # half size of the watched patch of chest about corner 0, m
     confirm_tool_change: Callable[[str], bool] = lambda tool: True
     on_progress: Callable[[str, float, str], None] = lambda stage, fraction, message: None
     on_data: Callable[[str, dict], None] = lambda topic, payload: None
@@ -71,6 +75,7 @@ class SessionResult:
     stage_robot_s: dict = field(default_factory=dict)  # robot (simulated) time per stage, s
     signals: list = field(default_factory=list)  # per line: (s_m, depth_m, is_bone) for the report
     error: str | None = None  # the exception that ended the session in FAULT
+    respiration: dict = field(default_factory=dict)  # the estimate after the tactile stage, lines compensated
     plan_checks: dict = field(
         default_factory=dict
     )  # "tactile", "us_ahead" (PLAN_TACTILE), "us" (PLAN_US): PlanReport.as_dict

@@ -273,7 +273,12 @@ def cmd_eval_registration(args) -> int:
         from sim_backend.eval.session_eval import eval_registration_cell
 
         result = eval_registration_cell(
-            args.phantom, trials=args.trials, seed=args.seed, workers=args.workers, fidelity=profile
+            args.phantom,
+            trials=args.trials,
+            seed=args.seed,
+            workers=args.workers,
+            fidelity=profile,
+            compensation=not args.no_respiration_compensation,
         )
     _print_json(result)
     return exit_code(result)
@@ -374,6 +379,11 @@ def register_planning(groups: dict) -> None:
         "ideal: sweeps sampled from the ground truth (fast, isolates registration)",
     )
     p.add_argument("--workers", type=int, default=2, help="trials in parallel processes")
+    p.add_argument(
+        "--no-respiration-compensation",
+        action="store_true",
+        help="the tactile samples as measured, not corrected to end-exhale by the respiration estimate",
+    )
     add_fidelity_flag(p)
     p.set_defaults(func=cmd_eval_registration)
     p = groups["eval"].add_parser("session", help="whole simulated sessions, metrics aggregated (paper beside)")

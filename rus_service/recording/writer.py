@@ -198,6 +198,18 @@ _RUS_FIELDS: dict[str, dict[str, Any]] = {
         "message": {"type": "string"},
     },
     "estop": {},
+    "respiration": {
+        "displacement_m": {**_NUMBERS, "description": "the chest from end-exhale, base frame, m"},
+        "phase": {"type": ["number", "null"], "minimum": 0, "maximum": 1},
+        "rate_hz": {"type": ["number", "null"]},
+        "amplitude_m": {"type": ["number", "null"]},
+        "confidence": {"type": "number", "minimum": 0, "maximum": 1},
+    },
+    "breathing_truth": {
+        "displacement_m": {**_NUMBERS, "description": "simulation only: the chest from rest (end-exhale), base, m"},
+        "velocity_m_s": _NUMBERS,
+        "phase": {"type": "number", "minimum": 0, "maximum": 1},
+    },
 }
 
 

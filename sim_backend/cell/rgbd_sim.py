@@ -149,13 +149,32 @@ class DepthCameraSim:
         noisy = depth + sigma * rng.standard_normal(depth.shape, dtype=np.float32)
         return np.where(depth > 0, np.maximum(noisy, 0.0), 0.0).astype(np.float32)
 
-    def _cast_rays(self) -> np.ndarray:
-        """Noiseless depth image: nearest hit of top surface, side walls and table; 0 = none."""
+    def render_patch(self, box_px: tuple[int, int, int, int], T_base_phantom: np.ndarray, frame_index: int = 0):
+        """(v1 - v0, u1 - u0) float32 depth Z (m, 0 = no return) of the pixels u0 <= u < u1, v0 <= v < v1 (box_px
+        = (u0, v0, u1, v1), clipped to the image) with the phantom body at T_base_phantom (a breathing chest's
+        pose now), cast for those pixels alone; noise as `render_depth` (seeded by frame_index), bias added."""
+        u0, v0 = max(0, int(box_px[0])), max(0, int(box_px[1]))
+        u1, v1 = min(self.width, int(box_px[2])), min(self.height, int(box_px[3]))
+        if u1 <= u0 or v1 <= v0:
+            raise ValueError(
+                f"box_px: an empty pixel box inside the {self.width} x {self.height} image, got {box_px!r}"
+            )
+        depth = self._cast_rays(T_base_phantom, (u0, v0, u1, v1))
+        rng = np.random.default_rng([self.seed, int(frame_index), 0x7061])  # "pa": patches, apart from full frames
+        sigma = self.noise_m + self.noise_per_m * depth
+        noisy = depth + np.float32(self.bias_m) + sigma * rng.standard_normal(depth.shape, dtype=np.float32)
+        return np.where(depth > 0, np.maximum(noisy, 0.0), 0.0).astype(np.float32)
+
+    def _cast_rays(self, T_base_phantom: np.ndarray | None = None, box_px: tuple | None = None) -> np.ndarray:
+        """Noiseless depth image: nearest hit of top surface, side walls and table; 0 = none. T_base_phantom:
+        the phantom body's pose (default its rest pose); box_px (u0, v0, u1, v1): those pixels only."""
         ph, s = self.phantom, self.phantom.spec
         hx, hy, z_base = s.size_x_m / 2, s.size_y_m / 2, -s.block_thickness_m
-        u, v = np.meshgrid(np.arange(self.width, dtype=float), np.arange(self.height, dtype=float))
+        u0, v0, u1, v1 = (0, 0, self.width, self.height) if box_px is None else box_px
+        u, v = np.meshgrid(np.arange(u0, u1, dtype=float), np.arange(v0, v1, dtype=float))
         d_camera = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], axis=-1)
-        T_phantom_camera = np.linalg.inv(ph.T_base_phantom) @ self.T_base_camera
+        T_base_phantom = ph.T_base_phantom if T_base_phantom is None else T_base_phantom
+        T_phantom_camera = np.linalg.inv(T_base_phantom) @ self.T_base_camera
         d = (d_camera @ T_phantom_camera[:3, :3].T).reshape(-1, 3)  # ray directions, phantom frame
         o = T_phantom_camera[:3, 3]  # optical centre, phantom frame
         best = np.full(d.shape[0], np.inf)
@@ -209,4 +228,4 @@ class DepthCameraSim:
             keep(t, down & (np.abs(p[:, 0]) <= hx + m) & (np.abs(p[:, 1]) <= hy + m))
         lo, hi = AZURE_KINECT_NFOV_RANGE_M
         depth = np.where((best >= lo) & (best <= hi), best, 0.0)
-        return depth.reshape(self.height, self.width).astype(np.float32)
+        return depth.reshape(v1 - v0, u1 - u0).astype(np.float32)

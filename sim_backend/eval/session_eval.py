@@ -24,12 +24,13 @@ from sim_backend.eval.trials import Guarded, split_failures
 
 
 def _tactile_trial(args) -> dict:
-    phantom, seed, template_phantom, fidelity = args
+    phantom, seed, template_phantom, fidelity, compensation = args
     from rus_service.perception.shipped import load_shipped_classifier
     from rus_service.planning.cpd import RegistrationRefused
     from rus_service.procedure import ScanProcedure
     from rus_service.scan_state import ScanStateMachine
-    from rus_service.session_types import SessionFault
+    from rus_service.session_types import SessionFault, SessionOptions
+    from sim_backend.eval.respiration_eval import respiration_errors
     from sim_backend.eval.truth import session_metrics
     from sim_backend.fidelity.errors import annotate_template
     from sim_backend.phantom_template import build_template_bundle
@@ -37,7 +38,8 @@ def _tactile_trial(args) -> dict:
 
     template = annotate_template(build_template_bundle(template_phantom), fidelity, seed)
     cell, runner, devices = build_sim_session(phantom, seed, fidelity=fidelity)
-    proc = ScanProcedure(runner, devices, template, ScanStateMachine(), classifier=load_shipped_classifier())
+    options = SessionOptions(respiration_compensation=compensation)
+    proc = ScanProcedure(runner, devices, template, ScanStateMachine(), options, classifier=load_shipped_classifier())
     out = {"seed": seed}
     t0 = time.perf_counter()
     proc.prepare()
@@ -47,6 +49,11 @@ def _tactile_trial(args) -> dict:
         return {**out, "plan_refused": str(exc)}
     proc.tactile_sweeps(lines)
     proc.sternum_sweeps()
+    if proc.respiration is not None and cell.breathing is not None:
+        out["respiration"] = {
+            **respiration_errors(cell, proc.respiration),
+            "compensated_lines": len(proc.result.respiration.get("compensated_lines", [])),
+        }
     all_rib = list(proc.result.rib_sweeps)
     for name, drop in (("full", None), ("partial", int(np.random.default_rng(seed).integers(len(all_rib))))):
         proc.result.rib_sweeps = all_rib if drop is None else all_rib[:drop] + all_rib[drop + 1 :]
@@ -94,13 +101,16 @@ def _failures(results: list, failed: list[dict], trials: int) -> dict:
     }
 
 
-def eval_registration_cell(phantom: str = "C", trials: int = 4, seed: int = 0, workers: int = 2, fidelity=None) -> dict:
-    """fidelity: the cells' profile (sim_backend/fidelity: a name, file or profile; None: ideal)."""
+def eval_registration_cell(
+    phantom: str = "C", trials: int = 4, seed: int = 0, workers: int = 2, fidelity=None, compensation: bool = True
+) -> dict:
+    """fidelity: the cells' profile (sim_backend/fidelity: a name, file or profile; None: ideal); compensation:
+    the tactile samples corrected by the respiration estimate (SessionOptions.respiration_compensation)."""
     from sim_backend.fidelity.profile import load_profile
 
     profile = load_profile(fidelity)
     ran, failed = split_failures(
-        _pool_map(_tactile_trial, [(phantom, seed + k, phantom, profile) for k in range(trials)], workers)
+        _pool_map(_tactile_trial, [(phantom, seed + k, phantom, profile, compensation) for k in range(trials)], workers)
     )
     results = [r for r in ran if "plan_refused" not in r]
     full = [r["full"] for r in results]
@@ -133,6 +143,17 @@ def eval_registration_cell(phantom: str = "C", trials: int = 4, seed: int = 0, w
         "scan_s_p50": float(np.median([r["scan_s"] for r in results])) if results else None,
         "paper": PAPER,
         "fidelity": profile.meta(),
+        "respiration_compensation": compensation,
+        "respiration": [{"seed": r["seed"], **r["respiration"]} for r in results if "respiration" in r],
+        "per_trial": [
+            {
+                "seed": r["seed"],
+                **{k: r["full"].get("registration", {}).get(k) for k in ("translation_mm", "rotation_deg")},
+                "path_hausdorff_mm": r["full"].get("path_hausdorff_mm"),
+                "refused": r["full"].get("refused"),
+            }
+            for r in results
+        ],
         **_failures(ran, failed, trials),
     }
 

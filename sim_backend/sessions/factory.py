@@ -18,6 +18,7 @@ from rus_service.hardware_session import safety_limits_from
 from rus_service.session_factory import KeepsLastRig, SessionRig
 from rus_service.template_bundle import TemplateBundle
 from rus_service.templates.library import load_named_template, template_names
+from sim_backend.cell.breathing import Breathing
 from sim_backend.cell.phantom import PRESET_NAMES
 from sim_backend.eval.truth import session_metrics, truth_from_phantom
 from sim_backend.fidelity.profile import load_profile
@@ -29,12 +30,26 @@ class CellTruth:
 
     def __init__(self, cell):
         self.cell = cell
+        # its own copy of the cell's breath sequence (the same spec and seed: the same breaths), so that the
+        # daemon's thread never draws breaths in the cell's
+        b = cell.breathing
+        self._breathing = None if b is None else Breathing(b.spec, cell.config.seed)
 
     def metrics(self, template: TemplateBundle, result) -> dict:
         return session_metrics(self.cell, template, result)
 
     def report_truth(self, template: TemplateBundle, result) -> dict:
         return truth_from_phantom(self.cell.phantom, template, result)
+
+    def stream(self, t_s: float) -> list[tuple[str, dict]]:
+        """`sim/breathing_truth` at robot time t_s (none for a still chest): the chest's true displacement
+        from end-exhale and velocity (base frame) and phase (sim_backend.cell.breathing; coughs not included)."""
+        if self._breathing is None:
+            return []
+        d, v, phase = self._breathing.state(max(0.0, t_s))
+        R = self.cell.phantom.T_base_phantom[:3, :3]
+        msg = {"t_s": t_s, "displacement_m": (R @ d).tolist(), "velocity_m_s": (R @ v).tolist(), "phase": phase}
+        return [("breathing_truth", msg)]
 
 
 class SimSessionFactory(KeepsLastRig):

@@ -45,6 +45,23 @@ class SimDevices:
         intr = CameraIntrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
         return points_base_from_depth(depth, intr, cam.T_base_camera_calibrated)  # the hand-eye calibration
 
+    def chest_points_base(self, center_base: np.ndarray, half_size_m: float) -> np.ndarray:
+        """(N, 3) base-frame points, m, of the RGB-D camera's pixels over the square of half size
+        `half_size_m` about `center_base` (in the base x-y plane), with the chest where it is now: the
+        respiration estimate's patch (rus_service.perception.respiration), rendered for those pixels alone."""
+        cam = self.cell.depth_camera()
+        c = np.asarray(center_base, dtype=float)
+        h = float(half_size_m)
+        square = c + np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+        uv, _ = cam.project_base(square)
+        u0, v0 = np.floor(uv.min(axis=0)).astype(int)
+        u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + 1
+        depth = cam.render_patch((u0, v0, u1, v1), self.cell.T_base_phantom_now(), frame_index=self.depth_frames)
+        self.depth_frames += 1
+        u0, v0 = max(0, u0), max(0, v0)
+        intr = CameraIntrinsics(cam.fx, cam.fy, cam.cx - u0, cam.cy - v0, depth.shape[1], depth.shape[0])
+        return points_base_from_depth(depth, intr, cam.T_base_camera_calibrated)
+
     def bmode_frame(self):
         seq, t_s, image = self.cell.capture_bmode()
         return seq, t_s, image, self.cell.tracked_probe_pose()

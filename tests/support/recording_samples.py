@@ -75,6 +75,22 @@ def _fields(topic: str, i: int, rng: np.random.Generator) -> dict:
             "message": "",
             "caller": {"user": "operator", "role": "operator", "via": "network", "verified": True},
         }
+    if topic == "respiration":
+        return {
+            "displacement_m": rng.normal(0.0, 1e-3, 3).tolist(),
+            "phase": (i % 10) / 10,
+            "rate_hz": 0.25,
+            "amplitude_m": 0.004,
+            "confidence": 0.8,
+            "breaths": i,
+            "frames": 30 * i,
+        }
+    if topic == "breathing_truth":
+        return {
+            "displacement_m": rng.normal(0.0, 1e-3, 3).tolist(),
+            "velocity_m_s": rng.normal(0.0, 1e-3, 3).tolist(),
+            "phase": (i % 10) / 10,
+        }
     if topic == "estop":
         return {"source": "test"}
     raise AssertionError(topic)
