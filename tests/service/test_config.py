@@ -55,6 +55,8 @@ def test_a_file_round_trip(tmp_path):
         ({"control": {"workspace_min_m": [0.0, 0.0]}}, "control.workspace_min_m"),
         ({"control": {"workspace_min_m": [1.0, 0.0, 0.0]}}, "control.workspace_min_m"),
         ({"scan": {"corners_source": "camera"}}, "scan.corners_source"),
+        ({"scan": {"respiration_compensation": "off"}}, "scan.respiration_compensation"),
+        ({"scan": {"respiration_patch_mm": 5.0}}, "scan.respiration_patch_mm"),
         ({"bus": "peer"}, "bus"),
         ({"bus": {"robto": "x"}}, "bus.robto"),
         ({"publish": {"image_rate_hz": 500.0}}, "publish.image_rate_hz"),
