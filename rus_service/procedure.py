@@ -176,6 +176,7 @@ class ScanProcedure:
             self.plan_us()
             self._stage(ScanState.US_SCAN, "intercostal path mapped")
             self.us_scan()
+            self.stop_watching_breathing()
             self._stage(ScanState.RECONSTRUCT, f"{len(self.result.frames)} frames")
             self.reconstruct()
             self._stage(ScanState.DONE, "session complete")
@@ -196,6 +197,8 @@ class ScanProcedure:
             self.result.registration = {"refused": exc.reason}
             self.retract_safely()
             self.sm.fault(f"registration refused: {exc.reason}")
+        finally:
+            self.stop_watching_breathing()
         return self.result
 
     def fault_stop(self, exc: BaseException) -> None:
@@ -373,9 +376,13 @@ class ScanProcedure:
     def watch_breathing(self) -> None:
         """Start the respiration estimate on the devices' view of the chest (a patch about corner 0 of the scan
         region, a frame every FRAME_PERIOD_CYCLES control cycles, the estimate published on
-        `state/respiration` every 30 frames); nothing when the devices do not show it (no chest_points_base)."""
+        `state/respiration` every 30 frames), from the first tactile line to the end of the ultrasound scan;
+        nothing when the devices do not show it (no chest_points_base: the result says so)."""
         chest = getattr(self.devices, "chest_points_base", None)
-        if chest is None or self._breathing_recorder is not None:
+        if chest is None:
+            self.result.respiration["unavailable"] = "the devices give no view of the chest (chest_points_base)"
+            return
+        if self._breathing_recorder is not None:
             return
         patch = PatchGeometry.from_corners(self.result.corners_base, half_size_m=self.options.respiration_patch_m)
         estimate = self.respiration = RespirationEstimate(patch)
@@ -386,7 +393,7 @@ class ScanProcedure:
             cycles += 1
             if cycles % FRAME_PERIOD_CYCLES:
                 return
-            estimate.push(snap.t_s, chest(patch.center_base, patch.half_size_m))
+            estimate.push(snap.t_s, chest(patch.square_base()))
             if estimate.frames % 30 == 0:
                 self.options.on_data("respiration", estimate.state(snap.t_s))
 
@@ -396,8 +403,9 @@ class ScanProcedure:
     def stop_watching_breathing(self) -> None:
         """End the respiration estimate's frames; the result keeps its last state."""
         record, self._breathing_recorder = self._breathing_recorder, None
-        if record is not None:
-            self.runner.runner.recorders.remove(record)
+        if record is None:
+            return
+        self.runner.runner.recorders.remove(record)
         if self.respiration is not None:
             state = self.respiration.state(self.runner.t_s)
             self.result.respiration.update(state)
@@ -428,7 +436,6 @@ class ScanProcedure:
                 self._sweep_line(f"S{k + 1}", T0, w[-1] - w[0], float(np.linalg.norm(w[-1] - w[0])), path_base=w)
             )
             self.options.on_progress(ScanState.STERNUM_PATHS.value, (k + 1) / len(paths), f"sternum path S{k + 1} done")
-        self.stop_watching_breathing()
 
     def result_line_rotation(self, direction: np.ndarray) -> np.ndarray:
         z = -self._n_out
@@ -565,6 +572,9 @@ class ScanProcedure:
         """Grab, classify and record the newest frame (search band along its beam, see tilted_band);
         returns its FrameView."""
         seq, t_s, image, T_base_probe = self.devices.bmode_frame()
+        if self.options.respiration_compensation and self.respiration is not None and self.respiration.compensates():
+            T_base_probe = T_base_probe.copy()  # the frame where it would be at end-exhale (the tactile cloud's phase)
+            T_base_probe[:3, 3] -= self.respiration.displacement(t_s)[0]
         band = tilted_band(US_TARGET_BAND_M, -T_base_probe[:3, 2] @ self._n_out)
         fv = classify_frame_view(
             image,

@@ -8,8 +8,8 @@ gives the chest's displacement since the first frame:
 
 - ventral (F z): the mean height of the surface inside the corner (EDGE_MARGIN_M in from both edges), within
   TOP_BAND_M of its median (a robust mean);
-- in-plane (F x, y): the shift of each edge, located in bins of EDGE_BIN_M along it halfway between the
-  outermost point on the surface (within TOP_BAND_M of its height) and the next point off it.
+- in-plane (F x, y): the shift of each edge, from the share of the surface's points in a strip across it
+  (`patch_measurement`).
 
 Over time (`RespirationEstimate`) the displacement series is smoothed (Savitzky-Golay over SMOOTH_S);
 end-exhales are the minima of the ventral displacement (prominence >= MIN_PROMINENCE_M, refined by a parabola
@@ -40,7 +40,6 @@ PATCH_INSET = 0.4  # so that it holds the surface although the corners are off b
 FRAME_PERIOD_CYCLES = 33  # one patch frame every 33 control cycles: 30 Hz of robot time
 EDGE_MARGIN_M = 0.008  # the surface inside the corner, this far from both edges (beyond a breath's motion)
 TOP_BAND_M = 0.005  # points within this of the surface's height are on it
-EDGE_BIN_M = 0.002  # edge points are located in bins of this width along the edge
 MIN_POINTS = 30  # a frame with fewer points on the surface is skipped
 SMOOTH_S = 0.35  # Savitzky-Golay window of the displacement series
 MIN_PROMINENCE_M = 0.3e-3  # an end-exhale: a minimum of the ventral displacement at least this deep
@@ -51,12 +50,12 @@ MIN_AMPLITUDE_M = 0.5e-3  # below it the chest counts as still (confidence 0: no
 
 @dataclass(frozen=True)
 class PatchGeometry:
-    """The watched patch: the corners' frame T_base_F, the corner in F, the inward signs of F x and y."""
+    """The watched patch: the corners' frame T_base_F, the corner in F, the inward signs of F x and y, the square's
+    half size and how far in from the corner its centre lies (m)."""
 
     T_base_F: np.ndarray
     corner_F: np.ndarray
     inward: np.ndarray  # (2,) +-1: the chest lies at sign * (p - corner) > 0 along F x and F y
-    center_base: np.ndarray
     half_size_m: float
     inset_m: float  # the patch's centre lies this far in from the corner along both edges
 
@@ -74,9 +73,14 @@ class PatchGeometry:
         T = frame_from_corners(c)
         corner_F = transform_points(np.linalg.inv(T), c[corner : corner + 1])[0]
         inward = -np.sign(corner_F[:2])
-        inset = PATCH_INSET * half_size_m
-        center = T[:3, :3] @ np.array([inward[0] * inset, inward[1] * inset, 0.0]) + c[corner]
-        return cls(T, corner_F, inward, center, float(half_size_m), inset)
+        return cls(T, corner_F, inward, float(half_size_m), PATCH_INSET * half_size_m)
+
+    def square_base(self) -> np.ndarray:
+        """(4, 3) the patch's corners in the base frame, m (on the corners' plane)."""
+        lo, hi = self.inset_m - self.half_size_m, self.inset_m + self.half_size_m
+        q = np.array([[lo, lo, 0.0], [hi, lo, 0.0], [hi, hi, 0.0], [lo, hi, 0.0]])
+        q[:, :2] *= self.inward
+        return transform_points(self.T_base_F, q + self.corner_F)
 
     def local(self, points_base: np.ndarray) -> np.ndarray:
         """(N, 3) points in the corner's own axes: F axes flipped so that the chest lies at x > 0, y > 0,
@@ -87,47 +91,34 @@ class PatchGeometry:
         return q[(q[:, 0] >= lo) & (q[:, 0] <= hi) & (q[:, 1] >= lo) & (q[:, 1] <= hi)]
 
 
-def _edge(q: np.ndarray, on_top: np.ndarray, axis: int, from_m: float, to_m: float) -> float | None:
-    """Mean position (m) along `axis` of the chest's edge across that axis, from bins of EDGE_BIN_M along the
-    other axis between from_m and to_m; None with fewer than three bins that show it."""
-    other = 1 - axis
-    edges = []
-    for lo in np.arange(from_m, to_m, EDGE_BIN_M):
-        b = (q[:, other] >= lo) & (q[:, other] < lo + EDGE_BIN_M)
-        top, off = q[b & on_top, axis], q[b & ~on_top, axis]
-        if not len(top):
-            continue
-        inner = top.min()
-        off = off[off < inner]
-        if len(off):
-            edges.append(0.5 * (inner + off.max()))
-    return float(np.mean(edges)) if len(edges) >= 3 else None
-
-
 def patch_measurement(points_base: np.ndarray, patch: PatchGeometry) -> np.ndarray | None:
     """(edge x, edge y, surface height) of one patch frame in the corner's axes, m; None when the frame does not
-    show the surface and both edges. The surface: the points within TOP_BAND_M of the patch's upper height (its
-    90th percentile); each edge is first taken coarsely (the surface's 2nd percentile along its axis) to choose
-    where, along the other edge, the surface lies (EDGE_MARGIN_M in from it)."""
+    show the surface inside the corner. The surface: the points within TOP_BAND_M of the patch's upper height
+    (its 90th percentile), then of the mean height inside the corner (EDGE_MARGIN_M in from the edges, taken
+    coarsely as the surface's 2nd percentile). An edge from the share of the surface's points: in the strip
+    across the x edge (every x of the patch, y inside the corner) the surface covers (hi - x_e) of its length,
+    and the inside (x from X0 to hi, the same y) covers (hi - X0) of it, so x_e = hi - (hi - X0) N_strip / N_in
+    (the camera's rays sample the surface evenly); y likewise. Sub-pixel: the counts run over many rows."""
     q = patch.local(points_base)
     if len(q) < MIN_POINTS:
         return None
     on_top = q[:, 2] >= np.percentile(q[:, 2], 90) - TOP_BAND_M
     if on_top.sum() < MIN_POINTS:
         return None
-    coarse = np.percentile(q[on_top, :2], 2, axis=0) + EDGE_MARGIN_M
-    inside = on_top & (q[:, 0] >= coarse[0]) & (q[:, 1] >= coarse[1])
-    if inside.sum() < MIN_POINTS:
+    x0, y0 = np.percentile(q[on_top, :2], 2, axis=0) + EDGE_MARGIN_M
+    hi = patch.inset_m + patch.half_size_m
+    inside = on_top & (q[:, 0] >= x0) & (q[:, 1] >= y0)
+    n_in = int(inside.sum())
+    if n_in < MIN_POINTS:
         return None
     z = q[inside, 2]
     z = z[np.abs(z - np.median(z)) <= TOP_BAND_M]
     height = float(z.mean())
     on_top = q[:, 2] >= height - TOP_BAND_M
-    h = patch.half_size_m + patch.inset_m
-    ex, ey = _edge(q, on_top, 0, coarse[1], h), _edge(q, on_top, 1, coarse[0], h)
-    if ex is None or ey is None:
-        return None
-    return np.array([ex, ey, height])
+    n_in = int((on_top & (q[:, 0] >= x0) & (q[:, 1] >= y0)).sum())
+    strip_x = int((on_top & (q[:, 1] >= y0)).sum())  # across the x edge: every x, y inside
+    strip_y = int((on_top & (q[:, 0] >= x0)).sum())
+    return np.array([hi - (hi - x0) * strip_x / n_in, hi - (hi - y0) * strip_y / n_in, height])
 
 
 class RespirationEstimate:
@@ -139,6 +130,7 @@ class RespirationEstimate:
         self._m: list[np.ndarray] = []  # patch_measurement per kept frame
         self.frames = 0  # frames pushed (kept or not)
         self._R = patch.T_base_F[:3, :3] @ np.diag([patch.inward[0], patch.inward[1], 1.0])  # corner axes -> base
+        self._cache: dict = {}  # what the kept frames give (series, end-exhales), until the next kept frame
 
     def push(self, t_s: float, points_base: np.ndarray) -> None:
         self.frames += 1
@@ -146,11 +138,24 @@ class RespirationEstimate:
         if m is not None and (not self._t or t_s > self._t[-1]):
             self._t.append(float(t_s))
             self._m.append(m)
+            self._cache = {}
+
+    def until(self, t_s: float) -> RespirationEstimate:
+        """The estimate as it stood at t_s: the frames kept up to t_s alone (what was published then)."""
+        past = RespirationEstimate(self.patch)
+        n = int(np.searchsorted(self._t, t_s, side="right"))
+        past._t, past._m, past.frames = self._t[:n], self._m[:n], n
+        return past
 
     # --- the series ---------------------------------------------------------------------------------
 
     def _series(self) -> tuple[np.ndarray, np.ndarray]:
         """(t (K,), displacement since the first kept frame (K, 3), corner axes, smoothed)."""
+        if "series" not in self._cache:
+            self._cache["series"] = self._smoothed()
+        return self._cache["series"]
+
+    def _smoothed(self) -> tuple[np.ndarray, np.ndarray]:
         t, m = np.asarray(self._t), np.asarray(self._m) - self._m[0]
         dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
         window = int(round(SMOOTH_S / dt)) | 1
@@ -160,6 +165,11 @@ class RespirationEstimate:
 
     def end_exhales(self) -> tuple[np.ndarray, np.ndarray]:
         """(times (B,), displacement there (B, 3), corner axes) of the end-exhales found so far."""
+        if "end_exhales" not in self._cache:
+            self._cache["end_exhales"] = self._end_exhales()
+        return self._cache["end_exhales"]
+
+    def _end_exhales(self) -> tuple[np.ndarray, np.ndarray]:
         if len(self._t) < 10:
             return np.zeros(0), np.zeros((0, 3))
         t, m = self._series()

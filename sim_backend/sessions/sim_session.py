@@ -45,14 +45,12 @@ class SimDevices:
         intr = CameraIntrinsics(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
         return points_base_from_depth(depth, intr, cam.T_base_camera_calibrated)  # the hand-eye calibration
 
-    def chest_points_base(self, center_base: np.ndarray, half_size_m: float) -> np.ndarray:
-        """(N, 3) base-frame points, m, of the RGB-D camera's pixels over the square of half size
-        `half_size_m` about `center_base` (in the base x-y plane), with the chest where it is now: the
-        respiration estimate's patch (rus_service.perception.respiration), rendered for those pixels alone."""
+    def chest_points_base(self, region_base: np.ndarray) -> np.ndarray:
+        """(N, 3) base-frame points, m, of the RGB-D camera's pixels over the region whose corners are
+        `region_base` (K, 3; base frame, m), with the chest where it is now: the respiration estimate's patch
+        (rus_service.perception.respiration), rendered for those pixels alone."""
         cam = self.cell.depth_camera()
-        c = np.asarray(center_base, dtype=float)
-        h = float(half_size_m)
-        square = c + np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+        square = np.asarray(region_base, dtype=float)
         uv, _ = cam.project_base(square)
         u0, v0 = np.floor(uv.min(axis=0)).astype(int)
         u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + 1
