@@ -289,7 +289,12 @@ def cmd_eval_session(args) -> int:
     from sim_backend.eval.trials import exit_code
 
     result = eval_sessions(
-        trials=args.trials, seed=args.seed, phantom=args.phantom, workers=args.workers, fidelity=fidelity_of(args)
+        trials=args.trials,
+        seed=args.seed,
+        phantom=args.phantom,
+        workers=args.workers,
+        fidelity=fidelity_of(args),
+        compensation=not args.no_respiration_compensation,
     )
     _print_json(result)
     return exit_code(result)
@@ -365,6 +370,15 @@ def cmd_bench_registration(args) -> int:
     return 0
 
 
+def add_compensation_flag(p) -> None:
+    p.add_argument(
+        "--no-respiration-compensation",
+        action="store_true",
+        help="the tactile samples (and B-mode frames' poses) as measured, not corrected to end-exhale by the "
+        "respiration estimate",
+    )
+
+
 def register_planning(groups: dict) -> None:
     p = groups["eval"].add_parser("registration", help="tactile registration on simulated phantoms at random poses")
     p.add_argument("--json", action="store_true", help="print JSON (the only format)")
@@ -379,11 +393,7 @@ def register_planning(groups: dict) -> None:
         "ideal: sweeps sampled from the ground truth (fast, isolates registration)",
     )
     p.add_argument("--workers", type=int, default=2, help="trials in parallel processes")
-    p.add_argument(
-        "--no-respiration-compensation",
-        action="store_true",
-        help="the tactile samples as measured, not corrected to end-exhale by the respiration estimate",
-    )
+    add_compensation_flag(p)
     add_fidelity_flag(p)
     p.set_defaults(func=cmd_eval_registration)
     p = groups["eval"].add_parser("session", help="whole simulated sessions, metrics aggregated (paper beside)")
@@ -392,6 +402,7 @@ def register_planning(groups: dict) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--phantom", default="C", help="preset or spec with a target (C)")
     p.add_argument("--workers", type=int, default=2)
+    add_compensation_flag(p)
     add_fidelity_flag(p)
     p.set_defaults(func=cmd_eval_session)
     p = groups["eval"].add_parser(

@@ -159,8 +159,9 @@ def eval_registration_cell(
 
 
 def _session_trial(args) -> dict:
-    phantom, seed, fidelity = args
+    phantom, seed, fidelity, compensation = args
     from rus_service.perception.shipped import load_shipped_classifier
+    from rus_service.session_types import SessionOptions
     from sim_backend.fidelity.errors import annotate_template
     from sim_backend.phantom_template import build_template_bundle
     from sim_backend.sessions.sim_session import run_sim_session
@@ -168,7 +169,12 @@ def _session_trial(args) -> dict:
     template = annotate_template(build_template_bundle(phantom), fidelity, seed)
     t0 = time.perf_counter()
     proc, result, metrics = run_sim_session(
-        template, phantom, seed, classifier=load_shipped_classifier(), fidelity=fidelity
+        template,
+        phantom,
+        seed,
+        options=SessionOptions(respiration_compensation=compensation),
+        classifier=load_shipped_classifier(),
+        fidelity=fidelity,
     )
     return {
         "seed": seed,
@@ -177,16 +183,20 @@ def _session_trial(args) -> dict:
         "metrics": metrics,
         "session_s": time.perf_counter() - t0,
         "stage_s": result.stage_s,
+        "respiration": {k: v for k, v in result.respiration.items() if k != "displacement_m"},
     }
 
 
-def eval_sessions(trials: int = 2, seed: int = 0, phantom: str = "C", workers: int = 2, fidelity=None) -> dict:
-    """fidelity: the cells' profile (a name, file or profile; None: ideal)."""
+def eval_sessions(
+    trials: int = 2, seed: int = 0, phantom: str = "C", workers: int = 2, fidelity=None, compensation: bool = True
+) -> dict:
+    """fidelity: the cells' profile (a name, file or profile; None: ideal); compensation: the tactile samples and
+    the B-mode frames' poses corrected by the respiration estimate (SessionOptions.respiration_compensation)."""
     from sim_backend.fidelity.profile import load_profile
 
     profile = load_profile(fidelity)
     results, failed = split_failures(
-        _pool_map(_session_trial, [(phantom, seed + k, profile) for k in range(trials)], workers)
+        _pool_map(_session_trial, [(phantom, seed + k, profile, compensation) for k in range(trials)], workers)
     )
     done = [r for r in results if r["state"] == "DONE"]
     m = [r["metrics"] for r in done]
@@ -205,6 +215,8 @@ def eval_sessions(trials: int = 2, seed: int = 0, phantom: str = "C", workers: i
         "target_hausdorff_covered_mm": _stats(x.get("target_hausdorff_covered_mm") for x in m),
         "fan_motions": _stats(x["fan_motions"] for x in m),
         "session_s": _stats(r["session_s"] for r in results),
+        "respiration_compensation": compensation,
+        "respiration": {r["seed"]: r["respiration"] for r in results if r.get("respiration")},
         "paper": PAPER,
         "fidelity": profile.meta(),
         **_failures([], failed, trials),
