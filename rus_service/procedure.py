@@ -37,7 +37,7 @@ from rus_service.fan_policy import (
     tilted_band,
 )
 from rus_service.geometry.transforms import frame_from_corners, planar, transform_points
-from rus_service.perception.respiration import FRAME_PERIOD_CYCLES, PatchGeometry, RespirationEstimate
+from rus_service.perception.respiration import FRAME_PERIOD_S, PatchGeometry, RespirationEstimate
 from rus_service.perception.tactile_signal import BONE, ENTRANCE, EXIT, resample_sweep
 from rus_service.perception.ultrasound import classify_frame_view
 from rus_service.planning.cpd import RegistrationRefused, register_rigid_cpd
@@ -133,7 +133,7 @@ class ScanProcedure:
         self._stage_t0 = 0.0
         self._stage_robot_t0 = 0.0
         self.respiration: RespirationEstimate | None = None  # the tactile stage's (watch_breathing)
-        self._breathing_recorder = None
+        self._breathing_watch = None
 
     # --- orchestration ------------------------------------------------------------------------------
 
@@ -375,37 +375,39 @@ class ScanProcedure:
 
     def watch_breathing(self) -> None:
         """Start the respiration estimate on the devices' view of the chest (a patch about corner 0 of the scan
-        region, a frame every FRAME_PERIOD_CYCLES control cycles, the estimate published on
+        region, a frame every FRAME_PERIOD_S of robot time, before the cycle due, the estimate published on
         `state/respiration` every 30 frames), from the first tactile line to the end of the ultrasound scan;
         nothing when the devices do not show it (no chest_points_base: the result says so)."""
         chest = getattr(self.devices, "chest_points_base", None)
         if chest is None:
             self.result.respiration["unavailable"] = "the devices give no view of the chest (chest_points_base)"
             return
-        if self._breathing_recorder is not None:
+        if self._breathing_watch is not None:
             return
         patch = PatchGeometry.from_corners(self.result.corners_base, half_size_m=self.options.respiration_patch_m)
         estimate = self.respiration = RespirationEstimate(patch)
-        cycles = 0
+        next_t = self.runner.t_s
 
-        def record(snap, out) -> None:
-            nonlocal cycles
-            cycles += 1
-            if cycles % FRAME_PERIOD_CYCLES:
+        def watch(t_s: float) -> None:
+            nonlocal next_t
+            if t_s < next_t:
                 return
-            estimate.push(snap.t_s, chest(patch.square_base()))
+            next_t += FRAME_PERIOD_S  # at the camera's rate; after a gap (a pause holds without frames) from now
+            if next_t <= t_s:
+                next_t = t_s + FRAME_PERIOD_S
+            estimate.push(t_s, chest(patch.square_base()))
             if estimate.frames % 30 == 0:
-                self.options.on_data("respiration", estimate.state(snap.t_s))
+                self.options.on_data("respiration", estimate.state(t_s))
 
-        self._breathing_recorder = record
-        self.runner.runner.recorders.append(record)
+        self._breathing_watch = watch
+        self.runner.watchers.append(watch)
 
     def stop_watching_breathing(self) -> None:
         """End the respiration estimate's frames; the result keeps its last state."""
-        record, self._breathing_recorder = self._breathing_recorder, None
+        record, self._breathing_watch = self._breathing_watch, None
         if record is None:
             return
-        self.runner.runner.recorders.remove(record)
+        self.runner.watchers.remove(record)
         if self.respiration is not None:
             state = self.respiration.state(self.runner.t_s)
             self.result.respiration.update(state)

@@ -22,6 +22,9 @@ class ProcedureRunner:
         self.resume = resume
         self.recorders = runner.recorders
         self.held_s = 0.0  # robot time spent holding in PAUSED
+        # watch(t_s) before every cycle the session commands (robot time, s): the session's own sensing at its
+        # rate (the respiration estimate's frames); apart from the runner's recorders, which record every cycle
+        self.watchers: list = []
 
     @property
     def active_s(self) -> float:
@@ -48,6 +51,8 @@ class ProcedureRunner:
             raise SessionFault(f"{trip.reason.value}: {trip.detail}")
 
     def checkpoint(self, T_hold: np.ndarray) -> None:
+        for watch in self.watchers:
+            watch(self.runner.t_s)
         self._raise_on_trip()
         if self.abort.is_set():
             raise SessionAborted("operator abort")

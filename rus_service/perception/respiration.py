@@ -37,7 +37,7 @@ from rus_service.geometry.transforms import frame_from_corners, transform_points
 PATCH_CORNER = 0  # corner of the scan region whose patch is watched (template order)
 PATCH_HALF_M = 0.025  # the patch: a square of this half size about the corner, moved in by PATCH_INSET of it
 PATCH_INSET = 0.4  # so that it holds the surface although the corners are off by millimetres (an RGB-D estimate)
-FRAME_PERIOD_CYCLES = 33  # one patch frame every 33 control cycles: 30 Hz of robot time
+FRAME_PERIOD_S = 1.0 / 30.0  # a patch frame at 30 Hz of robot time (the camera's rate)
 EDGE_MARGIN_M = 0.008  # the surface inside the corner, this far from both edges (beyond a breath's motion)
 TOP_BAND_M = 0.005  # points within this of the surface's height are on it
 MIN_POINTS = 30  # a frame with fewer points on the surface is skipped
