@@ -27,6 +27,10 @@ class MotionPlanRefused(SessionFault):
 
 
 class Devices(Protocol):
+    """The session's devices. Optional: `chest_points_base(region_base (K, 3)) -> (N, 3)`, the RGB-D points (base
+    frame, m) over a region of the chest now, which the respiration estimate watches (the simulator's devices
+    have it; without it the session runs without the estimate, and its result says so)."""
+
     pixel_spacing_m: float
 
     def depth_points_base(self) -> np.ndarray:
