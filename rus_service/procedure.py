@@ -132,7 +132,7 @@ class ScanProcedure:
         self._plan_budget = None  # the session's PlanBudget (PLAN_TACTILE makes it, PLAN_US spends the rest)
         self._stage_t0 = 0.0
         self._stage_robot_t0 = 0.0
-        self.respiration: RespirationEstimate | None = None  # the tactile stage's (watch_breathing)
+        self.respiration: RespirationEstimate | None = None  # from the first tactile line on (watch_breathing)
         self._breathing_watch = None
 
     # --- orchestration ------------------------------------------------------------------------------
@@ -404,10 +404,10 @@ class ScanProcedure:
 
     def stop_watching_breathing(self) -> None:
         """End the respiration estimate's frames; the result keeps its last state."""
-        record, self._breathing_watch = self._breathing_watch, None
-        if record is None:
+        watch, self._breathing_watch = self._breathing_watch, None
+        if watch is None:
             return
-        self.runner.watchers.remove(record)
+        self.runner.watchers.remove(watch)
         if self.respiration is not None:
             state = self.respiration.state(self.runner.t_s)
             self.result.respiration.update(state)
