@@ -51,7 +51,7 @@ def _tactile_trial(args) -> dict:
     proc.sternum_sweeps()
     if proc.respiration is not None and cell.breathing is not None:
         out["respiration"] = {
-            **respiration_errors(cell, proc.respiration),
+            **respiration_errors(cell, proc.respiration, every=30),  # once a second of robot time
             "compensated_lines": len(proc.result.respiration.get("compensated_lines", [])),
         }
     all_rib = list(proc.result.rib_sweeps)
