@@ -382,7 +382,7 @@ class ScanProcedure:
         if chest is None:
             self.result.respiration["unavailable"] = "the devices give no view of the chest (chest_points_base)"
             return
-        if self._breathing_watch is not None:
+        if self._breathing_watch is not None or self.result.corners_base is None:
             return
         patch = PatchGeometry.from_corners(self.result.corners_base, half_size_m=self.options.respiration_patch_m)
         estimate = self.respiration = RespirationEstimate(patch)
