@@ -76,6 +76,7 @@ from rus_service.session_factory import SessionFactory
 from rus_service.session_types import SessionFault, SessionOptions
 from rus_service.template_bundle import TemplateBundle
 
+TRUTH_EVERY_CYCLES = 40  # a simulated cell's truth stream (SessionTruth.stream) at 25 Hz of robot time
 CONTROL_BATCH_CYCLES = 100  # the 1 kHz control data in 10 Hz batches
 # what the session thread queued is put in 50 Hz bursts: every put wakes Zenoh's transmit thread and the
 # subscribers' (the recorder's) on this host, so fewer, fuller wake-ups leave the session thread more CPU;
@@ -195,6 +196,7 @@ class Daemon:
         self._lock = threading.RLock()
         self._cycle = 0
         self._control_batch: dict[str, list] = {}
+        self._truth = None  # the running session's SessionTruth (simulation only): its stream is published
         self.session = open_session(config.bus)
         pub = lambda topic: TopicPublisher(self.session, self.robot, topic)  # noqa: E731
         self.pubs = {
@@ -212,6 +214,8 @@ class Daemon:
                 "path_mapped",
                 "events",
                 "audit",
+                "respiration",
+                "breathing_truth",
             )
         }
         self.state_publisher = DeferredPublisher()  # the session thread's 100 Hz state and control batches
@@ -539,6 +543,8 @@ class Daemon:
             self._control_batch = {}
         if self._cycle % self._state_every_cycles == 0:
             batch += self._state_messages(snap, out)
+        if self._truth is not None and self._cycle % TRUTH_EVERY_CYCLES == 0:  # simulation only
+            batch += [(self.pubs[topic], msg) for topic, msg in self._truth.stream(snap.t_s)]
         if batch:
             self.state_publisher.submit(batch)
         if self._flush_at_submit:
@@ -968,6 +974,7 @@ class Daemon:
             rig = self.factory.open(seed, random_pose, put_state=self._put_if_due)
             self.event("info", "SESSION_RIG", json.dumps(rig.meta, default=str))  # e.g. the simulator's fidelity
             self._flush_at_submit = not rig.puts_state_while_waiting
+            self._truth = rig.truth
             runner = rig.runner
             self.tool = "indenter"
             runner.recorders.append(self._record_cycle)
@@ -985,6 +992,8 @@ class Daemon:
                 confirm_tool_change=self._confirm_tool,
                 on_progress=self._on_progress,
                 on_data=self._on_data,
+                respiration_compensation=self.config.scan.respiration_compensation,
+                respiration_patch_m=self.config.scan.respiration_patch_mm * 1e-3,
             )
             from rus_service.perception.shipped import load_shipped_classifier
 
@@ -992,6 +1001,7 @@ class Daemon:
                 runner, rig.devices, self.template, self.sm, options, classifier=load_shipped_classifier()
             )
             result = self.procedure.run()
+            self._truth = None  # the truth stream ends with the session (the rig's cell is not kept by it)
             self.state_publisher.flush()
             from rus_service.report import write_session_report
 

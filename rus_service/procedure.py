@@ -37,6 +37,7 @@ from rus_service.fan_policy import (
     tilted_band,
 )
 from rus_service.geometry.transforms import frame_from_corners, planar, transform_points
+from rus_service.perception.respiration import FRAME_PERIOD_S, PatchGeometry, RespirationEstimate
 from rus_service.perception.tactile_signal import BONE, ENTRANCE, EXIT, resample_sweep
 from rus_service.perception.ultrasound import classify_frame_view
 from rus_service.planning.cpd import RegistrationRefused, register_rigid_cpd
@@ -131,6 +132,8 @@ class ScanProcedure:
         self._plan_budget = None  # the session's PlanBudget (PLAN_TACTILE makes it, PLAN_US spends the rest)
         self._stage_t0 = 0.0
         self._stage_robot_t0 = 0.0
+        self.respiration: RespirationEstimate | None = None  # from the first tactile line on (watch_breathing)
+        self._breathing_watch = None
 
     # --- orchestration ------------------------------------------------------------------------------
 
@@ -173,6 +176,7 @@ class ScanProcedure:
             self.plan_us()
             self._stage(ScanState.US_SCAN, "intercostal path mapped")
             self.us_scan()
+            self.stop_watching_breathing()
             self._stage(ScanState.RECONSTRUCT, f"{len(self.result.frames)} frames")
             self.reconstruct()
             self._stage(ScanState.DONE, "session complete")
@@ -193,6 +197,8 @@ class ScanProcedure:
             self.result.registration = {"refused": exc.reason}
             self.retract_safely()
             self.sm.fault(f"registration refused: {exc.reason}")
+        finally:
+            self.stop_watching_breathing()
         return self.result
 
     def fault_stop(self, exc: BaseException) -> None:
@@ -356,12 +362,59 @@ class ScanProcedure:
             self.runner.checkpoint(self.runner.core.controller.T_base_tool_d)
             raise SessionFault(f"sweep {name} ended with {rec.outcome}")
         a = rec.arrays()
-        sweep = resample_sweep(a["p_base_tool"], a["axis_base_tool"], a["t_s"], a["wrench_tool"])
+        p_tip = a["p_base_tool"]
+        if self.options.respiration_compensation and self.respiration is not None and self.respiration.compensates():
+            # each sample where it was on the chest at end-exhale: the depth the classifier reads is then the
+            # indentation relative to the moving surface, and the cloud is at one respiratory phase
+            p_tip = p_tip - self.respiration.displacement(a["t_s"])
+            self.result.respiration.setdefault("compensated_lines", []).append(name)
+        sweep = resample_sweep(p_tip, a["axis_base_tool"], a["t_s"], a["wrench_tool"])
         detection = self.classifier.classify_depth(sweep.depth_m)
         self.result.signals.append((name, sweep.s_m, sweep.depth_m, detection.is_bone))
         return TactileSweep(sweep.p_tip, rib_extent(detection), name)
 
+    def watch_breathing(self) -> None:
+        """Start the respiration estimate on the devices' view of the chest (a patch about corner 0 of the scan
+        region, a frame every FRAME_PERIOD_S of robot time, before the cycle due, the estimate published on
+        `state/respiration` every 30 frames), from the first tactile line to the end of the ultrasound scan;
+        nothing when the devices do not show it (no chest_points_base: the result says so)."""
+        chest = getattr(self.devices, "chest_points_base", None)
+        if chest is None:
+            self.result.respiration["unavailable"] = "the devices give no view of the chest (chest_points_base)"
+            return
+        if self._breathing_watch is not None or self.result.corners_base is None:
+            return
+        patch = PatchGeometry.from_corners(self.result.corners_base, half_size_m=self.options.respiration_patch_m)
+        estimate = self.respiration = RespirationEstimate(patch)
+        next_t = self.runner.t_s
+
+        def watch(t_s: float) -> None:
+            nonlocal next_t
+            if t_s < next_t:
+                return
+            next_t += FRAME_PERIOD_S  # at the camera's rate; after a gap (a pause holds without frames) from now
+            if next_t <= t_s:
+                next_t = t_s + FRAME_PERIOD_S
+            estimate.push(t_s, chest(patch.square_base()))
+            if estimate.frames % 30 == 0:
+                self.options.on_data("respiration", estimate.state(t_s))
+
+        self._breathing_watch = watch
+        self.runner.watchers.append(watch)
+
+    def stop_watching_breathing(self) -> None:
+        """End the respiration estimate's frames; the result keeps its last state."""
+        watch, self._breathing_watch = self._breathing_watch, None
+        if watch is None:
+            return
+        self.runner.watchers.remove(watch)
+        if self.respiration is not None:
+            state = self.respiration.state(self.runner.t_s)
+            self.result.respiration.update(state)
+            self.options.on_data("respiration", state)
+
     def tactile_sweeps(self, lines) -> None:
+        self.watch_breathing()
         model = self.runner.core.model
         for k, line in enumerate(lines):
             T0 = line.T_base_tool(0.0)
@@ -521,6 +574,9 @@ class ScanProcedure:
         """Grab, classify and record the newest frame (search band along its beam, see tilted_band);
         returns its FrameView."""
         seq, t_s, image, T_base_probe = self.devices.bmode_frame()
+        if self.options.respiration_compensation and self.respiration is not None and self.respiration.compensates():
+            T_base_probe = T_base_probe.copy()  # the frame where it would be at end-exhale (the tactile cloud's phase)
+            T_base_probe[:3, 3] -= self.respiration.displacement(t_s)[0]
         band = tilted_band(US_TARGET_BAND_M, -T_base_probe[:3, 2] @ self._n_out)
         fv = classify_frame_view(
             image,

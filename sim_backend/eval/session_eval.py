@@ -24,12 +24,15 @@ from sim_backend.eval.trials import Guarded, split_failures
 
 
 def _tactile_trial(args) -> dict:
-    phantom, seed, template_phantom, fidelity, tactile = args
+    phantom, seed, template_phantom, fidelity, tactile, compensation = args
+    from dataclasses import replace
+
     from rus_service.perception.shipped import load_shipped_classifier
     from rus_service.planning.cpd import RegistrationRefused
     from rus_service.procedure import ScanProcedure
     from rus_service.scan_state import ScanStateMachine
-    from rus_service.session_types import SessionFault
+    from rus_service.session_types import SessionFault, SessionOptions
+    from sim_backend.eval.respiration_eval import respiration_errors
     from sim_backend.eval.truth import session_metrics
     from sim_backend.fidelity.errors import annotate_template
     from sim_backend.phantom_template import build_template_bundle
@@ -37,7 +40,10 @@ def _tactile_trial(args) -> dict:
 
     template = annotate_template(build_template_bundle(template_phantom), fidelity, seed)
     cell, runner, devices = build_sim_session(phantom, seed, fidelity=fidelity)
-    options, scan_template = (None, None) if tactile is None else (tactile.session_options(), tactile.scan_template())
+    options, scan_template = (
+        (SessionOptions(), None) if tactile is None else (tactile.session_options(), tactile.scan_template())
+    )
+    options = replace(options, respiration_compensation=compensation)
     proc = ScanProcedure(
         runner, devices, template, ScanStateMachine(), options, scan_template, classifier=load_shipped_classifier()
     )
@@ -53,6 +59,11 @@ def _tactile_trial(args) -> dict:
     out["tactile_robot_s"] = proc.runner.t_s - t_robot
     proc.sternum_sweeps()
     out["sternum_robot_s"] = proc.runner.t_s - t_robot - out["tactile_robot_s"]
+    if proc.respiration is not None and cell.breathing is not None:
+        out["respiration"] = {
+            **respiration_errors(cell, proc.respiration, every=30),  # once a second of robot time
+            "compensated_lines": len(proc.result.respiration.get("compensated_lines", [])),
+        }
     all_rib = list(proc.result.rib_sweeps)
     runs = [("full", None)]
     if len(all_rib) > 1:  # the paper's 7-of-8 protocol: the same sweeps without one random line
@@ -104,16 +115,28 @@ def _failures(results: list, failed: list[dict], trials: int) -> dict:
 
 
 def eval_registration_cell(
-    phantom: str = "C", trials: int = 4, seed: int = 0, workers: int = 2, fidelity=None, tactile=None
+    phantom: str = "C",
+    trials: int = 4,
+    seed: int = 0,
+    workers: int = 2,
+    fidelity=None,
+    tactile=None,
+    compensation: bool = True,
 ) -> dict:
     """fidelity: the cells' profile (sim_backend/fidelity: a name, file or profile; None: ideal); tactile: the
-    tactile stage's speed and lines (sim_backend.eval.speed_eval.TactileOptions; None: the session's defaults).
+    tactile stage's speed and lines (sim_backend.eval.speed_eval.TactileOptions; None: the session's defaults);
+    compensation: the tactile samples corrected by the respiration estimate
+    (SessionOptions.respiration_compensation).
     `tactile_robot_s` / `sternum_robot_s`: robot time of the rib lines / the sternum paths (mean, max), s."""
     from sim_backend.fidelity.profile import load_profile
 
     profile = load_profile(fidelity)
     ran, failed = split_failures(
-        _pool_map(_tactile_trial, [(phantom, seed + k, phantom, profile, tactile) for k in range(trials)], workers)
+        _pool_map(
+            _tactile_trial,
+            [(phantom, seed + k, phantom, profile, tactile, compensation) for k in range(trials)],
+            workers,
+        )
     )
     results = [r for r in ran if "plan_refused" not in r]
     full = [r["full"] for r in results]
@@ -148,13 +171,25 @@ def eval_registration_cell(
         "scan_s_p50": float(np.median([r["scan_s"] for r in results])) if results else None,
         "paper": PAPER,
         "fidelity": profile.meta(),
+        "respiration_compensation": compensation,
+        "respiration": [{"seed": r["seed"], **r["respiration"]} for r in results if "respiration" in r],
+        "per_trial": [
+            {
+                "seed": r["seed"],
+                **{k: r["full"].get("registration", {}).get(k) for k in ("translation_mm", "rotation_deg")},
+                "path_hausdorff_mm": r["full"].get("path_hausdorff_mm"),
+                "refused": r["full"].get("refused"),
+            }
+            for r in results
+        ],
         **_failures(ran, failed, trials),
     }
 
 
 def _session_trial(args) -> dict:
-    phantom, seed, fidelity = args
+    phantom, seed, fidelity, compensation = args
     from rus_service.perception.shipped import load_shipped_classifier
+    from rus_service.session_types import SessionOptions
     from sim_backend.fidelity.errors import annotate_template
     from sim_backend.phantom_template import build_template_bundle
     from sim_backend.sessions.sim_session import run_sim_session
@@ -162,7 +197,12 @@ def _session_trial(args) -> dict:
     template = annotate_template(build_template_bundle(phantom), fidelity, seed)
     t0 = time.perf_counter()
     proc, result, metrics = run_sim_session(
-        template, phantom, seed, classifier=load_shipped_classifier(), fidelity=fidelity
+        template,
+        phantom,
+        seed,
+        options=SessionOptions(respiration_compensation=compensation),
+        classifier=load_shipped_classifier(),
+        fidelity=fidelity,
     )
     return {
         "seed": seed,
@@ -171,16 +211,20 @@ def _session_trial(args) -> dict:
         "metrics": metrics,
         "session_s": time.perf_counter() - t0,
         "stage_s": result.stage_s,
+        "respiration": {k: v for k, v in result.respiration.items() if k != "displacement_m"},
     }
 
 
-def eval_sessions(trials: int = 2, seed: int = 0, phantom: str = "C", workers: int = 2, fidelity=None) -> dict:
-    """fidelity: the cells' profile (a name, file or profile; None: ideal)."""
+def eval_sessions(
+    trials: int = 2, seed: int = 0, phantom: str = "C", workers: int = 2, fidelity=None, compensation: bool = True
+) -> dict:
+    """fidelity: the cells' profile (a name, file or profile; None: ideal); compensation: the tactile samples and
+    the B-mode frames' poses corrected by the respiration estimate (SessionOptions.respiration_compensation)."""
     from sim_backend.fidelity.profile import load_profile
 
     profile = load_profile(fidelity)
     results, failed = split_failures(
-        _pool_map(_session_trial, [(phantom, seed + k, profile) for k in range(trials)], workers)
+        _pool_map(_session_trial, [(phantom, seed + k, profile, compensation) for k in range(trials)], workers)
     )
     done = [r for r in results if r["state"] == "DONE"]
     m = [r["metrics"] for r in done]
@@ -199,6 +243,8 @@ def eval_sessions(trials: int = 2, seed: int = 0, phantom: str = "C", workers: i
         "target_hausdorff_covered_mm": _stats(x.get("target_hausdorff_covered_mm") for x in m),
         "fan_motions": _stats(x["fan_motions"] for x in m),
         "session_s": _stats(r["session_s"] for r in results),
+        "respiration_compensation": compensation,
+        "respiration": {r["seed"]: r["respiration"] for r in results if r.get("respiration")},
         "paper": PAPER,
         "fidelity": profile.meta(),
         **_failures([], failed, trials),
