@@ -284,7 +284,12 @@ def cmd_eval_session(args) -> int:
     from sim_backend.eval.trials import exit_code
 
     result = eval_sessions(
-        trials=args.trials, seed=args.seed, phantom=args.phantom, workers=args.workers, fidelity=fidelity_of(args)
+        trials=args.trials,
+        seed=args.seed,
+        phantom=args.phantom,
+        workers=args.workers,
+        fidelity=fidelity_of(args),
+        phantoms=args.phantoms,
     )
     _print_json(result)
     return exit_code(result)
@@ -381,6 +386,13 @@ def register_planning(groups: dict) -> None:
     p.add_argument("--trials", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--phantom", default="C", help="preset or spec with a target (C)")
+    p.add_argument(
+        "--phantoms",
+        default=None,
+        metavar="SPEC",
+        help="randomised phantoms instead: trial k's drawn from this session campaign spec's ranges with "
+        "seed + k (e.g. sim_backend/campaign/specs/session_random.toml); per-trial metrics in 'per_trial'",
+    )
     p.add_argument("--workers", type=int, default=2)
     add_fidelity_flag(p)
     p.set_defaults(func=cmd_eval_session)

@@ -18,16 +18,31 @@ from rus_service.templates.paths import probe_axes_along
 from sim_backend.cell.bmode import BModeSimulator, probe_pose_on_surface
 from sim_backend.cell.phantom import Phantom, PhantomSpec, load_phantom_spec
 
+SWEEP_Y_M = (-0.06, 0.08)  # the template sweep's y range (phantom frame, m), covering phantom C's target
+
 
 def build_template_bundle(
-    phantom_spec="C", seed: int = 0, x_m: float | None = None, y_range_m=(-0.06, 0.08), frame_step_m: float = 0.001
+    phantom_spec="C",
+    seed: int = 0,
+    x_m: float | None = None,
+    y_range_m: tuple[float, float] | None = None,
+    frame_step_m: float = 0.001,
 ) -> TemplateBundle:
-    """A simulated template acquisition on `phantom_spec` (preset, file or spec) at its nominal pose."""
+    """A simulated template acquisition on `phantom_spec` (preset, file or spec) at its nominal pose: frames
+    along y at x_m (None: the target's centre) over y_range_m (None: SWEEP_Y_M, widened to 10 mm past the
+    target's ends and kept on the footprint)."""
     spec = phantom_spec if isinstance(phantom_spec, PhantomSpec) else load_phantom_spec(phantom_spec)
     phantom = Phantom(spec, seed=seed)
     if spec.target is None:
         raise ValueError(f"phantom {spec.name!r} has no target to plan a path on")
     x = spec.target.centre_x_m if x_m is None else x_m
+    if y_range_m is None:
+        reach = max(spec.target.semi_axis_x_m, spec.target.semi_axis_y_m) + 0.010
+        half_y = spec.size_y_m / 2 - 0.008
+        y_range_m = (
+            max(min(SWEEP_Y_M[0], spec.target.centre_y_m - reach), -half_y),
+            min(max(SWEEP_Y_M[1], spec.target.centre_y_m + reach), half_y),
+        )
     sim = BModeSimulator(phantom, seed=seed)
     centroids = []
     for k, y in enumerate(np.arange(y_range_m[0], y_range_m[1], frame_step_m)):

@@ -5,7 +5,8 @@ A trial is keyed by (index, variant, fidelity). Its seed depends only on the mas
 (the paired comparison), and any trial can be re-run alone. The phantom of a trial is the base phantom
 with each ranged key drawn uniformly (log-uniformly under `log_ranges`; integers when both ends are
 integers) from a generator seeded by the trial seed, redrawn up to MAX_PHANTOM_DRAWS times until the
-phantom validates; the pose is the base pose shifted by up to `pose.shift_mm` in x and y and turned by up
+phantom validates (a key named in `either_side` then takes a random sign: a target under the left or the
+right ribs); the pose is the base pose shifted by up to `pose.shift_mm` in x and y and turned by up
 to `pose.yaw_deg` (uniform).
 
 `load_campaign_spec` / `campaign_spec_from_dict` refuse, with a ValueError naming the key, an unknown key,
@@ -90,6 +91,7 @@ class CampaignSpec:
     options: dict  # the kind's options, defaults filled in
     variants: tuple[Variant, ...]
     source: dict  # the TOML as given (for DIR/campaign.json and the resume check)
+    either_side: tuple[str, ...] = ()  # ranged keys whose drawn value takes a random sign (phantom.either_side)
 
     def keys(self) -> list[tuple[int, str, str | None]]:
         """Every trial key (index, variant name, fidelity), index-major."""
@@ -242,7 +244,7 @@ def campaign_spec_from_dict(d: dict, spec_dir: str | Path = ".") -> CampaignSpec
         raise ValueError(f"fidelity: expected a profile name or a non-empty array of distinct names, got {fidelity!r}")
 
     phantom = _table(d, "phantom")
-    _check_keys(phantom, {"base", "ranges", "log_ranges"}, "phantom.")
+    _check_keys(phantom, {"base", "ranges", "log_ranges", "either_side"}, "phantom.")
     base_name = phantom.get("base", "A")
     if not isinstance(base_name, str):
         raise ValueError(f"phantom.base: expected a preset name or file, got {base_name!r}")
@@ -251,6 +253,14 @@ def campaign_spec_from_dict(d: dict, spec_dir: str | Path = ".") -> CampaignSpec
     log_ranges = _ranges(_table(phantom, "log_ranges", "phantom."), base, "phantom.log_ranges", log=True)
     for key in set(ranges) & set(log_ranges):
         raise ValueError(f"phantom.log_ranges.{key}: also in phantom.ranges")
+    either_side = phantom.get("either_side", [])
+    if not isinstance(either_side, list) or not all(isinstance(k, str) for k in either_side):
+        raise ValueError(f"phantom.either_side: expected an array of 'section.key' names, got {either_side!r}")
+    for key in either_side:
+        if key not in ranges and key not in log_ranges:
+            raise ValueError(f"phantom.either_side.{key}: not a key of phantom.ranges or phantom.log_ranges")
+        if key in ranges and all(isinstance(v, int) for v in ranges[key]):
+            raise ValueError(f"phantom.either_side.{key}: an integer range (a count) has no side")
     if kind == "session" and "target" not in base:
         raise ValueError(f"phantom.base: a session campaign needs a phantom with a [target], {base_name!r} has none")
 
@@ -301,6 +311,7 @@ def campaign_spec_from_dict(d: dict, spec_dir: str | Path = ".") -> CampaignSpec
         options,
         variants,
         copy.deepcopy(d),
+        tuple(either_side),
     )
 
 
@@ -342,6 +353,10 @@ def draw_phantom(spec: CampaignSpec, seed: int):
             for key, (lo, hi) in table.items():
                 section, _, leaf = key.rpartition(".")
                 d[section][leaf] = params[key] = _draw(rng, lo, hi, log)
+        for key in spec.either_side:  # after the ranges: a spec without either_side draws as before
+            section, _, leaf = key.rpartition(".")
+            if rng.random() < 0.5:
+                d[section][leaf] = params[key] = -d[section][leaf]
         try:
             phantom_spec_from_dict(d)
         except ValueError as exc:

@@ -5,7 +5,8 @@
   shipped bone classifier, sternum paths, tactile cloud) and the registration; then the same sweeps
   without one random line (the paper's 7-of-8 protocol). Errors against the cell's true pose.
 * `eval_sessions`: N whole sessions (tactile, registration, probe scan with fan motion,
-  reconstruction), metrics aggregated with the seed paper's numbers beside them.
+  reconstruction), metrics aggregated with the seed paper's numbers beside them; on a preset, or on
+  phantoms drawn from a session campaign spec's ranges (`phantoms`, one per trial seed).
 
 Trials run in worker processes (spawn), each deterministic for its seed. A trial that raises is
 recorded (seed, reason, traceback: "trial_failures", counted in "failed_trials") and the others go on;
@@ -138,7 +139,7 @@ def eval_registration_cell(phantom: str = "C", trials: int = 4, seed: int = 0, w
 
 
 def _session_trial(args) -> dict:
-    phantom, seed, fidelity = args
+    phantom, seed, fidelity, random_pose = args
     from rus_service.perception.shipped import load_shipped_classifier
     from sim_backend.fidelity.errors import annotate_template
     from sim_backend.phantom_template import build_template_bundle
@@ -147,7 +148,12 @@ def _session_trial(args) -> dict:
     template = annotate_template(build_template_bundle(phantom), fidelity, seed)
     t0 = time.perf_counter()
     proc, result, metrics = run_sim_session(
-        template, phantom, seed, classifier=load_shipped_classifier(), fidelity=fidelity
+        template,
+        phantom,
+        seed,
+        classifier=load_shipped_classifier(),
+        fidelity=fidelity,
+        random_phantom_pose=random_pose,
     )
     return {
         "seed": seed,
@@ -159,19 +165,41 @@ def _session_trial(args) -> dict:
     }
 
 
-def eval_sessions(trials: int = 2, seed: int = 0, phantom: str = "C", workers: int = 2, fidelity=None) -> dict:
-    """fidelity: the cells' profile (a name, file or profile; None: ideal)."""
+def _random_phantoms(path, seeds) -> tuple[list, list[dict]]:
+    """The phantoms of a session campaign spec's ranges (sim_backend/campaign/spec.py draw_phantom), one per
+    seed, and the drawn parameters of each (edge units). Refused (ValueError) for a spec of another kind or
+    one without ranges: a randomised session never runs on its base phantom itself."""
+    from sim_backend.campaign.spec import draw_phantom, load_campaign_spec
+
+    spec = load_campaign_spec(path)
+    if spec.kind != "session":
+        raise ValueError(f"--phantoms: {path} is a {spec.kind!r} campaign, not a 'session' one")
+    if not spec.ranges and not spec.log_ranges:
+        raise ValueError(f"--phantoms: {path} draws nothing (no phantom.ranges): every trial would be its base")
+    draws = [draw_phantom(spec, s) for s in seeds]
+    return [d[0] for d in draws], [d[1] for d in draws]
+
+
+def eval_sessions(
+    trials: int = 2, seed: int = 0, phantom: str = "C", workers: int = 2, fidelity=None, phantoms=None
+) -> dict:
+    """fidelity: the cells' profile (a name, file or profile; None: ideal). phantoms: a session campaign spec
+    (TOML path, sim_backend/campaign/specs/session_random.toml): trial k's phantom is drawn from its ranges
+    with seed + k (instead of `phantom`), its pose moved as for a preset (the spec's [pose] is the campaign's
+    own); the drawn parameters and each trial's metrics are listed in "per_trial"."""
     from sim_backend.fidelity.profile import load_profile
 
     profile = load_profile(fidelity)
+    seeds = [seed + k for k in range(trials)]
+    specs, params = _random_phantoms(phantoms, seeds) if phantoms is not None else ([phantom] * trials, None)
     results, failed = split_failures(
-        _pool_map(_session_trial, [(phantom, seed + k, profile) for k in range(trials)], workers)
+        _pool_map(_session_trial, [(specs[k], s, profile, True) for k, s in enumerate(seeds)], workers)
     )
     done = [r for r in results if r["state"] == "DONE"]
     m = [r["metrics"] for r in done]
-    return {
+    out = {
         "seed": seed,
-        "phantom": phantom,
+        "phantom": phantom if phantoms is None else str(phantoms),
         "done": len(done),
         "ended": {r["seed"]: (r["state"], r["fault"]) for r in results if r["state"] != "DONE"},
         "registration_translation_mm": _stats(x["registration"]["translation_mm"] for x in m),
@@ -193,3 +221,18 @@ def eval_sessions(trials: int = 2, seed: int = 0, phantom: str = "C", workers: i
             if r["state"] == "FAULT" and (r["fault"] or "").startswith("motion plan refused")
         },
     }
+    if params is not None:
+        by_seed = {r["seed"]: r for r in results}
+        out["per_trial"] = [
+            {
+                "seed": s,
+                "phantom": params[k],
+                **(
+                    {"state": by_seed[s]["state"], "fault": by_seed[s]["fault"], "metrics": by_seed[s]["metrics"]}
+                    if s in by_seed
+                    else {"state": "failed"}
+                ),
+            }
+            for k, s in enumerate(seeds)
+        ]
+    return out
