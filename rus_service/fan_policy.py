@@ -99,6 +99,15 @@ def fan_tilt_depth_px(target_mask: np.ndarray) -> float:
     return float(rows[0] + 0.5)
 
 
+def fan_c_h_px(target_mask: np.ndarray | None, plan_depth_px: float, min_depth_px: float) -> float:
+    """c_h for Eq. 5, pixels: the top of the target in the newest frame that showed it (fan_tilt_depth_px),
+    else (target_mask None) the plan's target depth; at least min_depth_px, the search band's top: a
+    shallower target (found by classify_frame_view's shallow search) or plan gets the tilt of a target
+    there, the steepest tilt the motion plan checked (session_plan.max_fan_tilt_rad), not a steeper one."""
+    c_h = fan_tilt_depth_px(target_mask) if target_mask is not None else float(plan_depth_px)
+    return max(c_h, float(min_depth_px))
+
+
 def fan_moves(l_adj_m: float) -> tuple[float, ...]:
     """Where a fan motion tilts, as moves along the scan direction from the transition pose (m, signed):
     from 0.4 L_adj back over the rib to L_adj into the gap, 0.35 L_adj (3.5 mm) apart.

@@ -31,9 +31,9 @@ from rus_service.control.tactile_sweep import run_tactile_sweep
 from rus_service.fan_policy import (
     FAN_MIN_RUN,
     FanSchedule,
+    fan_c_h_px,
     fan_moves,
     fan_tilt_about_aperture,
-    fan_tilt_depth_px,
     tilted_band,
 )
 from rus_service.geometry.transforms import frame_from_corners, planar, transform_points
@@ -69,6 +69,10 @@ LATCH_CYCLES = 10  # cycles an e-stop or fault stop may take to latch (the loop 
 # (the template's TARGET_BAND_M, from frames without indentation, would cut the top off). Where the
 # pleural line lies deeper than the band's top, what lies above it is not the target (reject_band_top).
 US_TARGET_BAND_M = (10e-3, TARGET_BAND_M[1])
+# Where no target is found in US_TARGET_BAND_M, a target shallower than its top (above the pleural line,
+# cut by the band's top and so rejected) is searched again from here (classify_frame_view's shallow_band_m):
+# below the probe's near field.
+US_SHALLOW_TARGET_BAND_M = (3e-3, TARGET_BAND_M[1])
 ELBOW_TOLERANCE_RAD = np.radians(0.5)  # _move_elbow: every joint this near the planned posture in the null space
 ELBOW_SETTLE_S = 5.0  # _move_elbow: after the posture blend, this long to settle
 
@@ -521,13 +525,14 @@ class ScanProcedure:
         """Grab, classify and record the newest frame (search band along its beam, see tilted_band);
         returns its FrameView."""
         seq, t_s, image, T_base_probe = self.devices.bmode_frame()
-        band = tilted_band(US_TARGET_BAND_M, -T_base_probe[:3, 2] @ self._n_out)
+        cos_tilt = -T_base_probe[:3, 2] @ self._n_out
         fv = classify_frame_view(
             image,
             self.devices.pixel_spacing_m,
-            target_band_m=band,
+            target_band_m=tilted_band(US_TARGET_BAND_M, cos_tilt),
             min_target_height_m=TARGET_MIN_HEIGHT_M,
             reject_band_top=True,
+            shallow_band_m=tilted_band(US_SHALLOW_TARGET_BAND_M, cos_tilt),
         )
         self.result.frames.append((t_s, T_base_probe, fv.view.value, fv.target, fv.unseen_columns))
         self.options.on_data("us_image", {"image": image, "seq": seq, "t_s": t_s, "T_base_image": T_base_probe})
@@ -556,11 +561,10 @@ class ScanProcedure:
         in the newest frame that showed it (the paper's "nearest intercostal space"; see
         fan_tilt_depth_px); every fan of the FanSchedule follows one."""
         l_adj = self.options.fan_l_adj_m if leaving_bone else -self.options.fan_l_adj_m  # leaving: look back
-        c_h_px = (
-            fan_tilt_depth_px(target.mask)
-            if target is not None  # every fan follows a target frame;
-            else self.template.target_depth_m / self.devices.pixel_spacing_m
-        )  # else the plan's depth
+        s = self.devices.pixel_spacing_m
+        c_h_px = fan_c_h_px(  # every fan follows a target frame; else the plan's depth
+            None if target is None else target.mask, self.template.target_depth_m / s, US_TARGET_BAND_M[0] / s
+        )
         theta = fan_tilt_angle(l_adj, c_h_px, self.devices.pixel_spacing_m)
         T_transition = self.runner.core.controller.T_base_tool_d  # the sweep's commanded pose
         for move_m in fan_moves(l_adj):

@@ -21,6 +21,8 @@ def target_outline_points(
     columns (W,) bool). An outline pixel counts only where the view did not end: pixels within
     margin_m of the search band's top or bottom, of the image's sides or of a column that is not
     seen (bone surface or acoustic shadow) lie where the view stopped, not where the target does.
+    The band's top is band_m's, or the frame's own search band's where that starts shallower (a shallow
+    target found by classify_frame_view's second search, TargetSegmentation.band_rows).
     Pixel centres map to the probe frame by pixel_to_probe (docs/contracts.md: x lateral, z depth).
     """
     s = float(pixel_spacing_m)
@@ -35,7 +37,8 @@ def target_outline_points(
         rows = np.arange(mask.shape[0])
         cols_ok = ~_dilated_columns(np.asarray(unseen_columns, dtype=bool), margin)
         cols_ok[:margin] = cols_ok[len(cols_ok) - margin :] = False
-        rows_ok = (rows >= r0 + margin) & (rows < r1 - margin)
+        top = r0 if seg.band_rows is None else min(r0, seg.band_rows[0])
+        rows_ok = (rows >= top + margin) & (rows < r1 - margin)
         v, u = np.nonzero(edge & rows_ok[:, None] & cols_ok[None, :])
         pts.append(transform_points(T_base_probe, pixel_to_probe(u, v, mask.shape[1], s)))
     return np.vstack(pts) if pts else np.zeros((0, 3))

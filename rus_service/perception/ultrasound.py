@@ -20,6 +20,11 @@ from scipy import ndimage
 
 DEFAULT_PIXEL_SPACING_M = 0.067e-3
 LIGHT_SMOOTHING_M = 0.1e-3  # Gaussian sigma of the bone and shadow detectors, m (one image for both)
+TARGET_LINE_OPENING_M = 1.0e-3  # segment_target(levels=3): bright lines thinner than this along the beam are
+# not the target (the pleural line and A-lines are about 0.4 mm; a target is millimetres tall)
+SHALLOW_MIN_CONTRAST = 2.0  # classify_frame_view's second search: contrast against the tissue class alone
+# (lung excluded) is lower than segment_target's default 4 against the whole band; the targets found there on
+# simulated phantoms scored 1.1..4.6, and nothing that was not the target was found at any contrast
 _TRUNCATE = 4.0  # ndimage.gaussian_filter's default: the kernel reaches round(4 sigma) pixels
 
 
@@ -132,6 +137,8 @@ class TargetSegmentation:
     centroid_px: (u, v) in pixels or None if nothing was found; centroid_mm: (lateral from the
     image's left edge, depth from the probe face) in mm, i.e. ((u + 0.5) s_u, (v + 0.5) s_v), or None; centroid_probe_m: (3,) in the
     probe frame, m, or None. The paper's c_h (centroid height in pixels) is centroid_px[1].
+    band_rows: (first, stop) image rows searched (None: not recorded), where the view of the target began and
+    ended along the beam (rus_service.target_outline).
     """
 
     mask: np.ndarray
@@ -141,6 +148,7 @@ class TargetSegmentation:
     centroid_px: np.ndarray | None
     centroid_mm: np.ndarray | None
     centroid_probe_m: np.ndarray | None
+    band_rows: tuple[int, int] | None = None
 
     @property
     def found(self) -> bool:
@@ -158,6 +166,7 @@ def segment_target(
     exclude_columns: np.ndarray | None = None,
     min_height_m: float = 0.0,
     reject_band_top: bool = False,
+    levels: int = 2,
 ) -> TargetSegmentation:
     """Segment the target: smooth the speckle, Otsu threshold inside the depth band, keep the largest component.
 
@@ -173,11 +182,21 @@ def segment_target(
     reject_band_top: components reaching the band's top row are not candidates: with the band's top
     above the pleural line, the tissue between them is Otsu's bright class against the dimmer lung,
     and a target whose top the band cuts is not seen whole.
+    levels: 2, the target is Otsu's brighter (darker) class; 3, the target is the brightest of three
+    (target_brighter only): a band that starts in the tissue above the pleural line holds the dim lung,
+    the tissue and a target brighter than that tissue, and two-class Otsu splits lung from tissue, so the
+    target merges with the tissue over it. Then the brighter class is split by Otsu again (level t2 over
+    the first level t1), the target is grown from its pixels above t2 into those above (t1 + t2) / 2 (the
+    speckle at t2 cuts into the target's edge), thin bright lines (pleura, A-lines) are opened away with a
+    vertical line of TARGET_LINE_OPENING_M, and its contrast is taken against the rest of the tissue class
+    (above t1): against the lung too, the tissue's spread would hide it.
     """
     img = _image(image)
     su, sv = _spacing(pixel_spacing_m)
     if smoothing_m < 0 or min_area_m2 < 0 or min_contrast < 0:
         raise ValueError("smoothing_m, min_area_m2, min_contrast: must be >= 0")
+    if levels not in (2, 3) or (levels == 3 and not target_brighter):
+        raise ValueError(f"levels: must be 2, or 3 with target_brighter, got {levels!r}")
     r0, r1 = _rows(depth_band_m, img.shape[0], sv)
     searched = np.ones(img.shape[1], dtype=bool)  # (W,) columns searched
     if exclude_columns is not None:
@@ -187,7 +206,9 @@ def segment_target(
         searched = ~cols
 
     def not_found(threshold: float, contrast: float) -> TargetSegmentation:
-        return TargetSegmentation(np.zeros(img.shape, dtype=bool), threshold, 0, contrast, None, None, None)
+        return TargetSegmentation(
+            np.zeros(img.shape, dtype=bool), threshold, 0, contrast, None, None, None, band_rows=(r0, r1)
+        )
 
     if not searched.any():
         return not_found(float("nan"), 0.0)
@@ -201,7 +222,20 @@ def segment_target(
     if np.ptp(values) == 0:
         return not_found(float("nan"), 0.0)
     threshold = otsu_threshold(values)
-    mask = search & ((smooth > threshold) if target_brighter else (smooth <= threshold))
+    background = search  # the pixels the target's contrast is measured against (with the target's own)
+    if levels == 2:
+        mask = search & ((smooth > threshold) if target_brighter else (smooth <= threshold))
+    else:
+        upper = values[values > threshold]
+        if upper.size < 2 or np.ptp(upper) == 0:
+            return not_found(threshold, 0.0)
+        t1, threshold = threshold, otsu_threshold(upper)
+        grown, _ = ndimage.label(search & (smooth > 0.5 * (t1 + threshold)))
+        seeds = np.unique(grown[search & (smooth > threshold)])
+        mask = np.isin(grown, seeds[seeds > 0])
+        line = max(int(round(TARGET_LINE_OPENING_M / sv)), 1)
+        mask = ndimage.binary_opening(mask, structure=np.ones((line, 1), dtype=bool))
+        background = search & (smooth > t1)
     labels, n = ndimage.label(mask)
     if n == 0:
         return not_found(threshold, 0.0)
@@ -225,7 +259,7 @@ def segment_target(
     largest[box] = ndimage.binary_fill_holes(labels[box] == k)
     largest &= search
     area = int(largest.sum())
-    rest = smooth[search & ~largest]
+    rest = smooth[background & ~largest]
     contrast = float(abs(smooth[largest].mean() - rest.mean()) / max(rest.std(), 1e-12)) if rest.size > 1 else 0.0
     if area * su * sv < min_area_m2 or contrast < min_contrast:
         return not_found(threshold, contrast)
@@ -241,6 +275,7 @@ def segment_target(
         centroid_px=centroid_px,
         centroid_mm=np.array([(centroid_px[0] + 0.5) * su, (centroid_px[1] + 0.5) * sv]) * 1e3,
         centroid_probe_m=pixel_to_probe(centroid_px[0], centroid_px[1], img.shape[1], (su, sv))[0],
+        band_rows=(r0, r1),
     )
 
 
@@ -438,10 +473,15 @@ def classify_frame_view(
     target_brighter: bool = True,
     min_target_height_m: float = 0.0,
     reject_band_top: bool = False,
+    shallow_band_m: tuple[float, float] | None = None,
 ) -> FrameView:
     """BONE if a bone surface spans >= min_bone_fraction of the columns, else TARGET if the
     target is segmented (outside the bone and shadow columns, inside target_band_m), else NONE.
-    min_target_height_m, reject_band_top: see segment_target."""
+    min_target_height_m, reject_band_top: see segment_target.
+    shallow_band_m: where no target is found in target_band_m, it is searched again in this band, which
+    starts above it (a target shallower than target_band_m's top is cut by it, and rejected with
+    reject_band_top): the brightest of three Otsu classes (segment_target levels=3), with at least
+    SHALLOW_MIN_CONTRAST against the tissue around it. None: no second search."""
     if not 0 < min_bone_fraction <= 1:
         raise ValueError("min_bone_fraction: must be in (0, 1]")
     img = _image(image)
@@ -458,6 +498,18 @@ def classify_frame_view(
         min_height_m=min_target_height_m,
         reject_band_top=reject_band_top,
     )
+    if shallow_band_m is not None and not target.found and target_brighter:
+        shallow = segment_target(
+            img,
+            pixel_spacing_m,
+            depth_band_m=shallow_band_m,
+            exclude_columns=bone.columns | shadow,
+            min_contrast=SHALLOW_MIN_CONTRAST,
+            min_height_m=min_target_height_m,
+            reject_band_top=reject_band_top,
+            levels=3,
+        )
+        target = shallow if shallow.found else target
     if bone.fraction >= min_bone_fraction:
         view = View.BONE
     elif target.found:
