@@ -1,9 +1,9 @@
 """The pre-planned template of a simulated phantom (`TemplateBundle`), as a template acquisition on the bench.
 
 The bone surface is the phantom's (what the seed paper annotated by hand in tracked ultrasound); the
-path comes from a simulated template ultrasound sweep over the target: the Otsu-segmented target's
-centroid in every frame that shows it, PCA of the centroids for the scan direction, start and stop
-from their projections. The template frame is the phantom frame (the frame of its footprint corners).
+path comes from a simulated template ultrasound sweep over the target: the target's centroid in every
+frame that shows it (segmented as in the session, outside bone and shadow: `template_frame_target`), PCA
+of the centroids for the scan direction, start and stop from their projections, PATH_END_MARGIN_M beyond. The template frame is the phantom frame (the frame of its footprint corners).
 `rus template export` writes it as a template file (rus_service.templates.format).
 """
 
@@ -11,14 +11,31 @@ from __future__ import annotations
 
 import numpy as np
 
-from rus_service.perception.ultrasound import segment_target
+from rus_service.perception.ultrasound import DEFAULT_PIXEL_SPACING_M, classify_frame_view
 from rus_service.planning.intercostal import path_from_target_centroids
+from rus_service.procedure import US_SHALLOW_TARGET_BAND_M
 from rus_service.template_bundle import TARGET_BAND_M, TARGET_MIN_HEIGHT_M, TEMPLATE_SPACING_M, TemplateBundle
 from rus_service.templates.paths import probe_axes_along
 from sim_backend.cell.bmode import BModeSimulator, probe_pose_on_surface
 from sim_backend.cell.phantom import Phantom, PhantomSpec, load_phantom_spec
 
 SWEEP_Y_M = (-0.06, 0.08)  # the template sweep's y range (phantom frame, m), covering phantom C's target
+PATH_END_MARGIN_M = 0.010  # the path goes on past the first and last centroid by L_adj (the fan's move): the
+# sweep reaches the ribs beyond the target's ends, whose edges get the fans that look under them
+
+
+def template_frame_target(image: np.ndarray, pixel_spacing_m: float):
+    """The target of one template frame (TargetSegmentation), classified as the session's frames are
+    (classify_frame_view): outside the bone and shadow columns, in TARGET_BAND_M (the probe not pressed)
+    or, where that shows none, from US_SHALLOW_TARGET_BAND_M's top."""
+    return classify_frame_view(
+        image,
+        pixel_spacing_m,
+        target_band_m=TARGET_BAND_M,
+        min_target_height_m=TARGET_MIN_HEIGHT_M,
+        reject_band_top=True,
+        shallow_band_m=(US_SHALLOW_TARGET_BAND_M[0], TARGET_BAND_M[1]),
+    ).target
 
 
 def build_template_bundle(
@@ -48,7 +65,7 @@ def build_template_bundle(
     for k, y in enumerate(np.arange(y_range_m[0], y_range_m[1], frame_step_m)):
         T_ph_probe = probe_pose_on_surface(phantom, x, y, aperture_dir_xy=(1.0, 0.0))
         image = sim.render(T_ph_probe, True, frame_index=k)
-        seg = segment_target(image, depth_band_m=TARGET_BAND_M, min_height_m=TARGET_MIN_HEIGHT_M)
+        seg = template_frame_target(image, DEFAULT_PIXEL_SPACING_M)
         if seg.found:
             centroids.append(T_ph_probe[:3, :3] @ seg.centroid_probe_m + T_ph_probe[:3, 3])
     if len(centroids) < 5:
@@ -57,7 +74,8 @@ def build_template_bundle(
     path = path_from_target_centroids(c, reference_direction=(0.0, 1.0, 0.0))
     depth = float(np.mean(phantom.surface_z(c[:, 0], c[:, 1]) - c[:, 2]))
     bone = phantom.bone_surface_points(TEMPLATE_SPACING_M)
-    waypoints = np.array([path.start, path.end], dtype=float)
+    along = (path.end - path.start) / np.linalg.norm(path.end - path.start)
+    waypoints = np.array([path.start - PATH_END_MARGIN_M * along, path.end + PATH_END_MARGIN_M * along])
     probe_x, probe_z = probe_axes_along(waypoints)
     return TemplateBundle(
         spec.name,

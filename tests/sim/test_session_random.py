@@ -117,3 +117,20 @@ def test_sessions_on_drawn_phantoms_reconstruct_the_target_within_5_mm():
     r = eval_sessions(trials=2, seed=1, workers=2, fidelity="bench", phantoms=SPEC_FILE)  # seeds 0 and 3: plan refused
     assert r["done"] == 2 and r["failed_trials"] == 0
     assert r["target_hausdorff_mm"]["max"] <= 5.0, r["per_trial"]
+
+
+def test_the_template_sweep_takes_no_lung_beside_a_rib_shadow_for_the_target():
+    """A template frame of phantom C beside a rib: Otsu over the whole band (bone and shadow columns in)
+    splits the black shadow from the lung and took the lung for the target (centroids 27 mm deep across the
+    sweep, up to 12 mm off the target's axis); the template sweep classifies frames as the session does."""
+    from rus_service.perception.ultrasound import DEFAULT_PIXEL_SPACING_M, segment_target
+    from rus_service.template_bundle import TARGET_BAND_M, TARGET_MIN_HEIGHT_M
+    from sim_backend.cell.bmode import BModeSimulator, probe_pose_on_surface
+    from sim_backend.cell.phantom import Phantom
+    from sim_backend.phantom_template import template_frame_target
+
+    phantom = Phantom(load_phantom_spec("C"), seed=0)
+    T = probe_pose_on_surface(phantom, 0.045, -0.040, aperture_dir_xy=(1.0, 0.0))  # 65 mm from the target's end
+    image = BModeSimulator(phantom, seed=0).render(T, True, frame_index=3)
+    assert segment_target(image, depth_band_m=TARGET_BAND_M, min_height_m=TARGET_MIN_HEIGHT_M).found  # the lung
+    assert not template_frame_target(image, DEFAULT_PIXEL_SPACING_M).found
