@@ -46,7 +46,8 @@ with NetFTEmulator(ManualFTBackend()) as netft, \\
     fri.open_session()                      # the FRI application monitors; nobody starts the overlay
     fri.start()
     print(json.dumps({"rdt_port": netft.udp_port, "http_port": netft.http_port}), flush=True)
-    sys.stdin.read()                        # until the test closes stdin
+    for _ in sys.stdin:                     # each line: the counters now; the test closing stdin ends it
+        print(json.dumps(fri.stats()), flush=True)
     print(json.dumps(fri.stats()), flush=True)
 """
 
@@ -191,6 +192,13 @@ default = "patient-7"
             assert wait_until(refused_start, timeout_s=60.0)
             assert refusals[-1].code == "INVALID_STATE" and "not commanding" in str(refusals[-1])  # waits for the robot
             assert client.call("status")["sessions"] == 0
+
+            def answered() -> bool:  # the real-time process answers the controller (a loaded machine: later)
+                emulators.stdin.write("stats\n")
+                emulators.stdin.flush()
+                return json.loads(emulators.stdout.readline()).get("answers", 0) > 0
+
+            assert wait_until(answered, timeout_s=60.0), "the real-time process never answered the controller"
         finally:
             session.close()
         daemon.send_signal(signal.SIGTERM)

@@ -29,14 +29,30 @@ def test_eval_registration_and_session_record_every_failed_trial_and_exit_1_when
 
     from sim_backend.cli import cmd_eval_registration, cmd_eval_session
 
-    args = argparse.Namespace(mode="cell", phantom="no-such-phantom", trials=2, seed=5, workers=1, fidelity="ideal")
+    args = argparse.Namespace(
+        mode="cell",
+        phantom="no-such-phantom",
+        trials=2,
+        seed=5,
+        workers=1,
+        fidelity="ideal",
+        no_respiration_compensation=False,
+    )
     assert cmd_eval_registration(args) == 1
     out = json.loads(capsys.readouterr().out)
     assert out["trials"] == 2 and out["failed_trials"] == 2
     assert [f["seed"] for f in out["trial_failures"]] == [5, 6]
     assert all("no-such-phantom" in f["reason"] and f["traceback"] for f in out["trial_failures"])
     assert out["translation_mm"] == {"mean": None, "max": None}
-    args = argparse.Namespace(phantom="no-such-phantom", trials=2, seed=0, workers=1, fidelity="ideal")
+    args = argparse.Namespace(
+        phantom="no-such-phantom",
+        trials=2,
+        seed=0,
+        workers=1,
+        fidelity="ideal",
+        no_respiration_compensation=False,
+        phantoms=None,
+    )
     assert cmd_eval_session(args) == 1
     out = json.loads(capsys.readouterr().out)
     assert out["failed_trials"] == 2 and out["done"] == 0 and out["plan_refused"] == {}
