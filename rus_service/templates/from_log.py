@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from rus_service.geometry.transforms import frame_from_corners, transform_points
+from rus_service.geometry.transforms import transform_points
 from rus_service.perception.us_template import compound_bone_points, uniform_template
 from rus_service.template_bundle import TEMPLATE_SPACING_M, TemplateBundle
+from rus_service.templates.assemble import bundle_in_template_frame, source_frame
 from rus_service.templates.format import template_to_doc
-from rus_service.templates.paths import probe_axes_along
 
 IMAGE_SUFFIX = "/us/image"
 POSE_SUFFIX = "/state/tool_pose"
@@ -139,25 +139,15 @@ def build_template_from_log(
     cloud_base = compound_bone_points(((image, T) for (_, image), T in zip(frames, T_probe)), pixel_spacing_m)
     if len(cloud_base) == 0:
         raise ValueError(f"{log}: no bone surface in any frame")
-    T_base_template = frame_from_corners(corners)
-    T_template_base = np.linalg.inv(T_base_template)
-    bone = uniform_template(transform_points(T_template_base, cloud_base), cell_m)
-    waypoints = transform_points(T_template_base, np.asarray(path_base_m, dtype=float))
-    probe_x, probe_z = probe_axes_along(waypoints)
-    bundle = TemplateBundle(
+    T_base_template, T_template_base = source_frame(corners)
+    bundle = bundle_in_template_frame(
         name,
-        bone[:, :2],
-        np.zeros((0, 3)),
-        waypoints[0],
-        waypoints[-1],
-        float(rib_pitch_m),
-        float(target_depth_m),
-        bone_points_m=bone,
-        path_m=waypoints,
-        probe_x=probe_x,
-        probe_z=probe_z,
-        corners_m=transform_points(T_template_base, corners),
-        T_source_template=T_base_template,
+        uniform_template(transform_points(T_template_base, cloud_base), cell_m),
+        path_base_m,
+        corners,
+        T_base_template,
+        rib_pitch_m,
+        target_depth_m,
         source="us-sweep",
         source_detail=f"{Path(log).name}: {len(frames)} tracked frames, source frame the robot base, m",
     )
@@ -166,7 +156,7 @@ def build_template_from_log(
         "frames": len(images),
         "frames_tracked": len(frames),
         "cloud_points": int(len(cloud_base)),
-        "template_points": int(len(bone)),
+        "template_points": int(len(bundle.bone_points_m)),
         "pixel_spacing_mm": 1e3 * pixel_spacing_m,
         "cell_mm": 1e3 * cell_m,
     }

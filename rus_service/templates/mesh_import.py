@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rus_service.geometry.transforms import frame_from_corners, transform_points
+from rus_service.geometry.transforms import transform_points
 from rus_service.perception.us_template import uniform_template
 from rus_service.template_bundle import TEMPLATE_SPACING_M, TemplateBundle
+from rus_service.templates.assemble import bundle_in_template_frame, source_frame
 from rus_service.templates.format import template_to_doc
-from rus_service.templates.paths import probe_axes_along
 from rus_service.templates.slicer import LPS_TO_RAS, corner_points, path_points
 
 MESH_UNITS = {"mm": 1e-3, "m": 1.0}
@@ -83,27 +83,18 @@ def import_template(
             f"corners: neither {path_file} holds a markup named 'corners' nor is a --corners file given "
             "(the four corners of the chest region, 0: -x -y, 1: +x -y, 2: +x +y, 3: -x +y)"
         )
-    T_ras_template = frame_from_corners(corners_ras)
-    T_template_ras = np.linalg.inv(T_ras_template)
+    T_ras_template, T_template_ras = source_frame(corners_ras)
     bone = skin_facing_points(transform_points(T_template_ras, points_ras), triangles)
     if cell_m > 0:
         bone = uniform_template(bone, cell_m)
-    waypoints = transform_points(T_template_ras, path_ras)
-    probe_x, probe_z = probe_axes_along(waypoints)
-    bundle = TemplateBundle(
+    bundle = bundle_in_template_frame(
         name,
-        bone[:, :2],
-        np.zeros((0, 3)),
-        waypoints[0],
-        waypoints[-1],
-        float(rib_pitch_m),
-        float(target_depth_m),
-        bone_points_m=bone,
-        path_m=waypoints,
-        probe_x=probe_x,
-        probe_z=probe_z,
-        corners_m=transform_points(T_template_ras, corners_ras),
-        T_source_template=T_ras_template,
+        bone,
+        path_ras,
+        corners_ras,
+        T_ras_template,
+        rib_pitch_m,
+        target_depth_m,
         source="import",
         source_detail=f"bone {Path(bone_file).name} ({bone_space}, {bone_units}), path "
         f"{Path(path_file).name}; source frame RAS, m",
