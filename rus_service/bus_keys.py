@@ -30,10 +30,10 @@ TOPICS: dict[str, str] = {
     "us_image": "us/image",  # payload: raw uint8 pixels; attachment JSON (width, height, seq, t_s, pixel_spacing_m, T_base_image)
     "events": "events",  # level, code, message
     "heartbeat": "heartbeat",  # app_seq, t_s: the application loop's own heartbeat (a stuck loop stops it)
-    "audit": "audit",
+    "audit": "audit",  # method, caller {user, role, via, verified}, ok, code: every controlling or refused RPC
     "respiration": "state/respiration",  # displacement_m (base, from end-exhale), phase 0..1, rate_hz, amplitude_m, confidence — 1 Hz
     # simulation only, for evaluation (the product never reads it): the simulated chest's true breathing
-    "breathing_truth": "sim/breathing_truth",  # displacement_m (base), velocity_m_s, phase 0..1 — 25 Hz  # method, caller {user, role, via, verified}, ok, code: every controlling or refused RPC
+    "breathing_truth": "sim/breathing_truth",  # displacement_m (base), velocity_m_s, phase 0..1 — 25 Hz
 }
 
 RPC_METHODS = (
