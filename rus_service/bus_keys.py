@@ -15,10 +15,10 @@ _ROBOT_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 # Streams, published by the daemon. Value: (key suffix, JSON fields, default rate note)
 TOPICS: dict[str, str] = {
-    "joints": "state/joints",  # q_rad[7], tau_measured_nm[7], tau_commanded_nm[7] — >= 100 Hz
-    "tool_pose": "state/tool_pose",  # T_base_tool (4x4 row-major), frame names — >= 100 Hz
-    "wrench": "state/wrench",  # wrench_tool [Fx Fy Fz N, Tx Ty Tz Nm] (tool frame) — >= 100 Hz
-    "safety": "state/safety",  # tripped, reason, detail, limits summary — >= 100 Hz
+    "joints": "state/joints",  # q_rad[7], tau_measured_nm[7], tau_commanded_nm[7] — [publish] state_rate_hz (100 Hz)
+    "tool_pose": "state/tool_pose",  # T_base_tool (4x4 row-major), frame names — [publish] state_rate_hz (100 Hz)
+    "wrench": "state/wrench",  # wrench_tool [Fx Fy Fz N, Tx Ty Tz Nm] (tool frame) — [publish] state_rate_hz (100 Hz)
+    "safety": "state/safety",  # tripped, reason, detail, limits summary — [publish] state_rate_hz (100 Hz)
     "timing": "state/timing",  # cycle counters, late cycles, compute_us p50/p99 — 10 Hz
     "control": "state/control",  # batched 1 kHz control data (arrays per field) — 10 Hz batches
     "scan_state": "scan/state",  # state, previous, reason — on change

@@ -51,11 +51,11 @@ class ProcedureRunner:
             raise SessionFault(f"{trip.reason.value}: {trip.detail}")
 
     def checkpoint(self, T_hold: np.ndarray) -> None:
-        for watch in self.watchers:
-            watch(self.runner.t_s)
-        self._raise_on_trip()
+        self._raise_on_trip()  # a trip or an abort first: the watchers' sensing never delays the safe stop
         if self.abort.is_set():
             raise SessionAborted("operator abort")
+        for watch in self.watchers:
+            watch(self.runner.t_s)
         while self.sm.state == ScanState.PAUSED:  # hold still; the primitive is frozen
             if self.abort.is_set():
                 raise SessionAborted("operator abort while paused")
